@@ -140,10 +140,16 @@ def resolve_dataset(name: str, root: str | os.PathLike | None = None) -> Resolve
 
 
 def load_scene(name: str, root: str | os.PathLike | None = None, options: dict | None = None):
-    """Load a scene by name with loader options (the user's `dataset.*` keys)."""
+    """Load a scene by name (or FORMAT:PATH) with loader options (the user's `dataset.*` keys).
+
+    Option values may be strings (coerced to the loader's default types) or typed values.
+    """
+    from harness.config import resolve_loader_options
+
     resolved = resolve_dataset(name, root)
     fn = import_target(resolved.loader)
-    opts = {**resolved.options, **(options or {})}
+    opts = resolve_loader_options(name, fn, resolved.options, options or {})
     scene = fn(resolved.path, **opts) if resolved.path is not None else fn(**opts)
     scene.name = name
+    scene.provenance.params = {**scene.provenance.params, **opts}
     return scene

@@ -1,0 +1,246 @@
+"""The `harness` command line: a thin shim over harness.runner / bench / tables (imports methods lazily).
+
+Errors caused by the user's input print one line (`error: ...`) and exit with status 2; `--debug` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import functools
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import click
+
+from harness.errors import HarnessError
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def user_errors(fn):
+    """Turn HarnessError (and Ctrl-C) into one line and an exit status, unless --debug."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctx = click.get_current_context()
+        debug = (ctx.find_root().params or {}).get("debug", False)
+        try:
+            return fn(*args, **kwargs)
+        except HarnessError as exc:
+            if debug:
+                raise
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            click.echo("interrupted: results written with status 'interrupted'", err=True)
+            sys.exit(130)
+
+    return wrapper
+
+
+def _check_datasets_package() -> None:
+    from harness.compat import check_datasets_package
+
+    check_datasets_package()
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show full tracebacks instead of one-line errors.")
+def main(debug: bool) -> None:
+    """Pose-estimation experiment harness: run methods on scenes, score them, record them for Rerun."""
+
+
+@main.command("list")
+@click.option("--data-root", default=None, help="Data root (default: $HARNESS_DATA, else ./data).")
+@user_errors
+def list_cmd(data_root: str | None) -> None:
+    """List methods and datasets (and whether each dataset is found under the data root)."""
+    from harness import registry
+
+    click.echo("methods:")
+    width = max(len(n) for n in registry.METHODS)
+    for name, spec in registry.METHODS.items():
+        click.echo(f"  {name:<{width}}  {spec.description}")
+    click.echo(f"datasets (data root: {registry.data_root(data_root)}):")
+    width = max(len(n) for n in registry.DATASETS)
+    for name, spec in registry.DATASETS.items():
+        if spec.subdir is None:
+            where = "generated"
+        else:
+            path = registry.data_root(data_root) / spec.subdir
+            where = f"found at {path}" if path.is_dir() else f"not found ({path})"
+        click.echo(f"  {name:<{width}}  {spec.description}; {where}")
+    click.echo("any folder: " + ", ".join(f"{f}:PATH" for f in registry.FORMATS))
+
+
+def _common_run_options(fn):
+    for opt in reversed([
+        click.option("--preset", default="default", show_default=True, help="Named method configuration."),
+        click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+                     help="Override a method option, or a loader option as dataset.KEY=VALUE (repeatable)."),
+        click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"])),
+        click.option("--out", "out_dir", default="recordings", show_default=True, type=click.Path(file_okay=False),
+                     help="Output folder for .rrd/.json/.npz."),
+        click.option("--data-root", default=None, help="Data root (default: $HARNESS_DATA, else ./data)."),
+    ]):
+        fn = opt(fn)
+    return fn
+
+
+@main.command()
+@click.option("--method", "-m", required=True, help="Method name (see `harness list`).")
+@click.option("--dataset", "-d", required=True, help="Dataset name or FORMAT:PATH.")
+@_common_run_options
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--json", "json_path", default=None, type=click.Path(dir_okay=False), help="Also write the results JSON here.")
+@click.option("--spawn", is_flag=True, help="Open the recording in the Rerun viewer afterwards.")
+@user_errors
+def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_path, spawn) -> None:
+    """Run one method on one dataset; write a recording, results JSON and poses; print the metrics."""
+    from harness import runner
+    from harness.config import parse_overrides
+
+    _check_datasets_package()
+    debug = click.get_current_context().find_root().params.get("debug", False)
+    req = runner.RunRequest(method=method, dataset=dataset, preset=preset, overrides=parse_overrides(sets),
+                            seed=seed, device=device, out_dir=Path(out_dir), data_root=data_root,
+                            json_path=Path(json_path) if json_path else None, debug=debug)
+    console = _console()
+    with console.status(f"[bold]{method}[/] on [bold]{dataset}[/] ..."):
+        results = runner.run(req, console=console)
+    _print_run(results)
+    if spawn:
+        _open_viewer(Path(results["recording"]))
+    if results["status"] != "ok":
+        sys.exit(1)
+
+
+def _print_run(results: dict) -> None:
+    from harness.tables import markdown_table
+
+    status = results["status"]
+    line = f"{results['method']} on {results['dataset']}: {status}, registered {results['n_registered']}/{results['n_images']}"
+    if results.get("error"):
+        line += f" ({results['error']})"
+    click.echo(line)
+    metrics = {k: v for k, v in results.get("metrics", {}).items() if v is not None}
+    if metrics:
+        click.echo("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()))
+    stats = {k: v for k, v in results.get("stats", {}).items() if isinstance(v, (int, float))}
+    if stats:
+        click.echo("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
+    click.echo(f"  time: {results['time_s'].get('total', 0):.1f} s; recording: {results['recording']}; json: {results['_json_path']}")
+    if status == "ok" and metrics:
+        click.echo(markdown_table([results]))
+
+
+@main.command()
+@click.option("--methods", required=True, help="Comma-separated method names.")
+@click.option("--datasets", required=True, help="Comma-separated dataset names.")
+@click.option("--seeds", default="0", show_default=True, help="Comma-separated seeds.")
+@click.option("--jobs", "-j", default=1, show_default=True, type=int, help="Runs in parallel (processes).")
+@_common_run_options
+@user_errors
+def bench(methods, datasets, seeds, jobs, preset, sets, device, out_dir, data_root) -> None:
+    """Run a methods x datasets x seeds matrix and print a markdown table (mean ± std per cell)."""
+    from harness import bench as bench_mod
+    from harness.config import parse_overrides
+
+    _check_datasets_package()
+    try:
+        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        raise HarnessError(f"--seeds {seeds}: expected comma-separated integers") from None
+    split = lambda s: [x.strip() for x in s.split(",") if x.strip()]  # noqa: E731
+
+    def progress(res: dict) -> None:
+        click.echo(f"  {res['dataset']:>20} {res['method']:<16} seed {res['seed']}: {res['status']}"
+                   f" {res['n_registered']}/{res['n_images']}"
+                   + (f" ate_rel={res['metrics']['ate_rel']:.3g}" if res.get("metrics", {}).get("ate_rel") is not None else "")
+                   + (f" ({res['error']})" if res.get("error") else ""), err=True)
+
+    results, table, bench_dir = bench_mod.bench(split(methods), split(datasets), seed_list, preset=preset,
+                                                overrides=parse_overrides(sets), jobs=jobs, out_dir=Path(out_dir),
+                                                data_root=data_root, device=device, progress=progress)
+    click.echo(table)
+    click.echo(f"\nbench written to {bench_dir} (table.md, results.json, one .rrd/.json/.npz per run)", err=True)
+    if any(r["status"] != "ok" for r in results):
+        sys.exit(1)
+
+
+@main.command()
+@click.argument("results", nargs=-1, required=True, type=click.Path())
+@user_errors
+def compare(results) -> None:
+    """Print the comparison table from earlier results (JSON files or folders of them)."""
+    from harness.tables import load_results, markdown_table
+
+    click.echo(markdown_table(load_results(list(results))))
+
+
+def _find_recording(target: Path) -> list[Path]:
+    if target.is_dir():
+        files = sorted(target.rglob("*.rrd"))
+    elif target.suffix == ".rrd":
+        files = [target]
+    else:
+        files = [target.with_suffix(".rrd")]
+    files = [f for f in files if f.is_file()]
+    if not files:
+        raise HarnessError(f"{target}: no .rrd recording found")
+    return files
+
+
+def _open_viewer(path: Path) -> None:
+    files = _find_recording(path)
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    if not Path(exe).exists() and not shutil.which("rerun"):
+        raise HarnessError("the Rerun viewer (`rerun`) is not on PATH; it comes with rerun-sdk")
+    subprocess.Popen([exe, *map(str, files)])
+
+
+@main.command()
+@click.argument("run_path", type=click.Path())
+@user_errors
+def view(run_path) -> None:
+    """Open a run's recording (a .rrd, its .json, or a folder such as a bench) in the Rerun viewer."""
+    _open_viewer(Path(run_path))
+
+
+@main.command()
+@click.argument("what", type=click.Choice(["transnet"]))
+@click.option("--preset", default="cpu", show_default=True, help="Training preset.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a training option.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
+@click.option("--out", "out_dir", default="recordings/train", show_default=True, type=click.Path(file_okay=False))
+@user_errors
+def train(what, preset, sets, seed, device, out_dir) -> None:
+    """Train a learned method (TransformationNet) and write a checkpoint plus a training recording."""
+    from harness.config import parse_overrides, resolve_method_config
+    from harness.runner import resolve_device, seed_everything
+
+    try:
+        from methods.transnet import train as train_mod
+    except ImportError as exc:
+        raise HarnessError(f"training for {what} is not available: {exc}") from None
+    config = resolve_method_config(f"train {what}", train_mod.TRAIN_PRESETS, preset, parse_overrides(sets))
+    dev = resolve_device(device)
+    seed_everything(seed)
+    from harness.recording import Recorder
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with Recorder(out / f"train-{what}-{preset}-s{seed}.rrd", method=what) as rec:
+        rec.log_config({"preset": preset, "seed": seed, "device": dev, **config})
+        ckpt = train_mod.main(config, out, dev, seed, rec)
+    click.echo(f"checkpoint: {ckpt}")
+
+
+if __name__ == "__main__":
+    main()
