@@ -1,0 +1,158 @@
+"""Sparse bundle adjustment over all cameras and points (scipy least_squares, analytic sparse Jacobian).
+
+Convention: cameras as cam_from_world (C, 4, 4), points (P, 3) world, observations as parallel arrays
+obs_cam (M,), obs_point (M,), obs_uv (M, 2) pixels, K (C, 3, 3). The rotation of camera c is updated as
+R_c = exp(delta_c) R0_c with delta_c in the parameter vector (no singularities, delta stays small), the
+translation t_c directly. The Jacobian's sparsity is the visibility matrix: observation m touches the
+6 parameters of camera obs_cam[m] and the 3 of point obs_point[m] only.
+
+Gauge: the cameras in `fixed` are held constant (the first registered camera); the overall scale stays
+free, which the trust region handles (seed 002 does not mention the gauge at all).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+
+from harness.geometry import _so3_left_jacobian, hat, make_pose, so3_exp
+
+
+@dataclass
+class BundleResult:
+    cam_from_world: np.ndarray  # (C, 4, 4)
+    points: np.ndarray  # (P, 3)
+    initial_cost: float  # 0.5 * sum of robust-loss residuals, px^2
+    final_cost: float
+    initial_rmse_px: float
+    final_rmse_px: float
+    nfev: int
+
+
+def _project(K: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K (M, 3, 3), camera-frame points p (M, 3) -> pixels (M, 2), w (M,)."""
+    h = np.einsum("mij,mj->mi", K, p)
+    return h[:, :2] / h[:, 2:3], h[:, 2]
+
+
+def reprojection_errors(cam_from_world, points, obs_cam, obs_point, obs_uv, K) -> np.ndarray:
+    """Per-observation reprojection error [px] (M,)."""
+    p = np.einsum("mij,mj->mi", cam_from_world[obs_cam, :3, :3], points[obs_point]) + cam_from_world[obs_cam, :3, 3]
+    uv, _ = _project(K[obs_cam], p)
+    return np.linalg.norm(uv - obs_uv, axis=1)
+
+
+def bundle_adjust(
+    cam_from_world: np.ndarray,
+    points: np.ndarray,
+    obs_cam: np.ndarray,
+    obs_point: np.ndarray,
+    obs_uv: np.ndarray,
+    K: np.ndarray,
+    fixed_cams: np.ndarray | list[int] = (0,),
+    loss: str = "huber",
+    f_scale: float = 1.0,
+    max_nfev: int = 50,
+    ftol: float = 1e-6,
+    use_analytic: bool = True,
+) -> BundleResult:
+    """Jointly refine cameras and points by minimising the robust reprojection error.
+
+    use_analytic False gives scipy the same sparsity (jac_sparsity = visibility pattern) and lets it take
+    finite differences (the seed's approach; slower). Returns a BundleResult.
+    """
+    cam_from_world = np.asarray(cam_from_world, np.float64)
+    points = np.asarray(points, np.float64)
+    obs_cam = np.asarray(obs_cam, np.int64)
+    obs_point = np.asarray(obs_point, np.int64)
+    obs_uv = np.asarray(obs_uv, np.float64)
+    C, P, M = len(cam_from_world), len(points), len(obs_cam)
+    free = np.ones(C, bool)
+    free[np.asarray(list(fixed_cams), np.int64)] = False
+    cam_slot = -np.ones(C, np.int64)
+    cam_slot[free] = np.arange(free.sum())
+    n_cam_par = 6 * int(free.sum())
+    R0 = cam_from_world[:, :3, :3]
+    t0 = cam_from_world[:, :3, 3]
+    Kobs = K[obs_cam]
+    slot = cam_slot[obs_cam]
+    obs_free = slot >= 0
+
+    def unpack(x):
+        cam = x[:n_cam_par].reshape(-1, 6)
+        R = R0.copy()
+        t = t0.copy()
+        dR = so3_exp(cam[:, :3])
+        R[free] = dR @ R0[free]
+        t[free] = cam[:, 3:]
+        return R, t, x[n_cam_par:].reshape(P, 3), cam[:, :3]
+
+    def fun(x):
+        R, t, X, _ = unpack(x)
+        p = np.einsum("mij,mj->mi", R[obs_cam], X[obs_point]) + t[obs_cam]
+        uv, _ = _project(Kobs, p)
+        return (uv - obs_uv).ravel()
+
+    # sparsity pattern (rows 2m, 2m+1): camera block (6) where free, point block (3)
+    m_free = np.flatnonzero(obs_free)
+    cam_cols = n_cam_par and (6 * slot[m_free][:, None] + np.arange(6))
+    r_cam = np.repeat(2 * m_free[:, None] + np.arange(2), 6, axis=1)  # (Mf, 12)
+    c_cam = np.tile(cam_cols, 2) if n_cam_par else np.zeros((0, 12), np.int64)
+    pt_cols = n_cam_par + 3 * obs_point[:, None] + np.arange(3)
+    r_pt = np.repeat(2 * np.arange(M)[:, None] + np.arange(2), 3, axis=1)  # (M, 6)
+    c_pt = np.tile(pt_cols, 2)
+    rows = np.concatenate([r_cam.ravel(), r_pt.ravel()])
+    cols = np.concatenate([c_cam.ravel(), c_pt.ravel()])
+    shape = (2 * M, n_cam_par + 3 * P)
+
+    def jac(x):
+        R, t, X, delta = unpack(x)
+        p = np.einsum("mij,mj->mi", R[obs_cam], X[obs_point]) + t[obs_cam]
+        uv, w = _project(Kobs, p)
+        # d uv / d p = (K[:2] - uv K[2]) / w   (2, 3) per observation
+        Jp = (Kobs[:, :2, :] - uv[:, :, None] * Kobs[:, 2:3, :]) / w[:, None, None]
+        J_X = Jp @ R[obs_cam]  # (M, 2, 3)
+        Jf = Jp[m_free]
+        # d(exp(d) Y)/d d = -[exp(d) Y]x J_l(d), with exp(d) Y = p - t
+        Jl = _so3_left_jacobian(delta)[slot[m_free]]
+        J_rot = -Jf @ hat(p[m_free] - t[obs_cam[m_free]]) @ Jl
+        J_cam = np.concatenate([J_rot, Jf], 2)  # (Mf, 2, 6)
+        # row-major over (row, col) blocks to match rows/cols above
+        vals = np.concatenate([J_cam.reshape(-1, 12).ravel(), J_X.reshape(-1, 6).ravel()])
+        return sp.csr_matrix((vals, (rows, cols)), shape=shape)
+
+    x0 = np.concatenate([np.concatenate([np.zeros((int(free.sum()), 3)), t0[free]], 1).ravel(), points.ravel()])
+    r0 = fun(x0)
+    kwargs = dict(method="trf", loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev, ftol=ftol,
+                  xtol=1e-10, tr_solver="lsmr")
+    if use_analytic:
+        res = least_squares(fun, x0, jac=jac, **kwargs)
+    else:
+        sparsity = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=shape)
+        res = least_squares(fun, x0, jac_sparsity=sparsity, **kwargs)
+    R, t, X, _ = unpack(res.x)
+    rho0 = _robust_cost(r0, loss, f_scale)
+    return BundleResult(
+        cam_from_world=make_pose(R, t), points=X, initial_cost=rho0, final_cost=float(res.cost),
+        initial_rmse_px=float(np.sqrt(np.mean(r0.reshape(-1, 2) ** 2) * 2)) if M else 0.0,
+        final_rmse_px=float(np.sqrt(np.mean(res.fun.reshape(-1, 2) ** 2) * 2)) if M else 0.0,
+        nfev=int(res.nfev),
+    )
+
+
+def _robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
+    z = (r / f_scale) ** 2
+    if loss == "linear":
+        rho = z
+    elif loss == "huber":
+        rho = np.where(z <= 1, z, 2 * np.sqrt(z) - 1)
+    elif loss == "soft_l1":
+        rho = 2 * (np.sqrt(1 + z) - 1)
+    elif loss == "cauchy":
+        rho = np.log1p(z)
+    else:
+        rho = z
+    return float(0.5 * f_scale**2 * np.sum(rho))
