@@ -107,10 +107,12 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=np.float64)
     cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
     vee = np.stack(
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
     )
+    # atan2(sin, cos) instead of arccos(cos): arccos loses half the digits near 0 and near pi
+    # (an error of ~1e-8 rad at pi - 1e-8), atan2 keeps full precision everywhere
+    theta = np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos)
     sin = np.sin(theta)
     out = np.empty(R.shape[:-2] + (3,))
     small = theta < 1e-6
