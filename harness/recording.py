@@ -30,7 +30,8 @@ flow/<m>/<i>_<j>, and `log_image`/`log_depth` entities become `<first>/<m>/<rest
 The input images and world/gt stay shared (they are identical across runs).
 
 Timelines: `frame` (image index / registration order) and `step` (optimiser iteration), both sequences, set with
-`set_frame` / `set_step` and sticky until changed. Rerun also adds its own `log_time` timeline.
+`set_frame` / `set_step` and sticky until changed. Rerun also adds its own `log_time` timeline. Rerun keeps the
+current time per thread: log from the thread that called set_frame/set_step.
 
 Saving: `RecordingStream.save(path)` is called before anything is logged, so the SDK's file sink streams each
 batch (micro-batches of ~200 ms) straight to the final path; there is no temporary file. After `flush()` the file
