@@ -42,7 +42,7 @@ def bench(methods: list[str], datasets: list[str], seeds: list[int], *, preset: 
             for seed in seeds:
                 req = runner.RunRequest(method=method, dataset=dataset, preset=preset, overrides=dict(overrides or {}),
                                         seed=seed, device=device, out_dir=bench_dir, data_root=data_root,
-                                        recording_id=recording_id, run_id=f"s{seed}")
+                                        recording_id=recording_id, run_id=f"s{seed}", overlay=True)
                 runner.prepare(req)  # fail fast on bad names/options before running anything
                 requests.append(req)
     results: list[dict] = []

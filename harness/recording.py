@@ -264,6 +264,7 @@ class Recorder:
         self._gt_plane_distance: float | None = None
         self._est_plane_distance: float | None = None
         self._logged_cams: set[int] = set()
+        self._logged_named: dict[str, set[int]] = {}
         self._match_pairs: set[tuple[int, int]] = set()
         self._views: dict[str, list[str]] = {}  # blueprint tab -> 2D view origins, in first-logged order
         self._used_step = False
@@ -382,8 +383,12 @@ class Recorder:
         registered: np.ndarray | None = None,
         *,
         image_plane_distance: float | None = None,
+        name: str | None = None,
     ) -> None:
         """Log all estimated cameras and `world/<method>/trajectory` at the current time.
+
+        name: log under `world/<method>/<name>/` instead (the runner logs the final estimate aligned to the
+        reference as `aligned`, beside the method's own-frame cameras).
 
         world_from_cam: (N, 4, 4); K: (N, 3, 3) or (3, 3) shared; sizes_wh: N (width, height);
         registered: (N,) bool (default: poses that are finite). Cameras logged before and now unregistered are
@@ -405,18 +410,20 @@ class Recorder:
             centres[ok], default=self._gt_plane_distance or 1.0
         )
         color = method_color(self.method)
+        base = f"world/{self.method}" if name is None else f"world/{self.method}/{entity_part(name)}"
+        logged = self._logged_cams if name is None else self._logged_named.setdefault(base, set())
         for i in range(n):
-            entity = f"world/{self.method}/cam_{i}"
+            entity = f"{base}/cam_{i}"
             if ok[i]:
                 self._log_camera_at(entity, poses[i], Ks[i], sizes[i], self._est_plane_distance, color)
-                self._logged_cams.add(i)
-            elif i in self._logged_cams:
+                logged.add(i)
+            elif i in logged:
                 self._stream.log(entity, rr.Clear(recursive=False))
-                self._logged_cams.discard(i)
+                logged.discard(i)
         if ok.sum() >= 2:
-            self._stream.log(f"world/{self.method}/trajectory", rr.LineStrips3D([centres[ok]], colors=[color]))
+            self._stream.log(f"{base}/trajectory", rr.LineStrips3D([centres[ok]], colors=[color]))
         else:
-            self._stream.log(f"world/{self.method}/trajectory", rr.Clear(recursive=False))
+            self._stream.log(f"{base}/trajectory", rr.Clear(recursive=False))
 
     def log_points(self, points: np.ndarray, colors: np.ndarray | None = None, name: str = "points") -> None:
         """Log 3D points (M, 3) with optional (M, 3) uint8 RGB colours at `world/<method>/<name>`, current time."""

@@ -48,6 +48,7 @@ class RunRequest:
     json_path: Path | None = None
     recording_id: str | None = None
     run_id: str | None = None
+    overlay: bool = False  # benches: namespace 2D/metric entities by method so runs overlay in one viewer
     debug: bool = False
 
 
@@ -197,7 +198,7 @@ def run(req: RunRequest, console=None) -> dict:
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
 
-    recorder = Recorder(rrd_path, method=req.method, recording_id=req.recording_id)
+    recorder = Recorder(rrd_path, method=req.method, recording_id=req.recording_id, overlay=req.overlay)
     recorder.log_config(full_config)
     recorder.log_scene(scene)
 
