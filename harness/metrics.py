@@ -241,7 +241,7 @@ def pose_auc(errors: np.ndarray, thresholds) -> list[float]:
 
 def evaluate_poses(
     est_world_from_cam: np.ndarray,
-    ref_world_from_cam: np.ndarray,
+    ref_world_from_cam: np.ndarray | None,
     registered: np.ndarray | None = None,
     rpe_delta: int = 1,
 ) -> dict:
@@ -262,8 +262,16 @@ def evaluate_poses(
       auc_rot_5/15/30: `pose_auc` of `relative_rotation_errors` over all N(N-1)/2 pairs (unregistered = fail).
       n_registered, registration_rate: count and fraction of registered images.
     With fewer than 3 registered images every alignment-based metric (ate_*, rot_err_deg, rpe_*, barf_*) is
-    None; the AUCs and counts are still given.
+    None; the AUCs and counts are still given. Without reference poses (`ref_world_from_cam` None) every
+    metric but the counts is None.
     """
+    if ref_world_from_cam is None:
+        est = np.asarray(est_world_from_cam, dtype=np.float64)
+        reg = np.all(np.isfinite(est), axis=(1, 2)) if registered is None else np.asarray(registered, bool)
+        out = {key: None for key in METRIC_KEYS}
+        out["n_registered"] = int(reg.sum())
+        out["registration_rate"] = float(reg.mean()) if len(reg) else 0.0
+        return out
     est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
     n = len(est)
     n_reg = int(reg.sum())

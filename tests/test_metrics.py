@@ -363,3 +363,25 @@ def test_translation_direction_error():
     reg = np.ones(8, bool)
     reg[0] = False
     assert np.isinf(m.relative_translation_direction_errors(est, ref, reg)[:7]).all()
+
+
+def test_collapsed_estimate_gives_relative_ate_one():
+    # e.g. a NeRF run initialised at identity that never moved: every centre at one point
+    rng = np.random.default_rng(9)
+    ref = random_trajectory(rng, 10)
+    est = np.broadcast_to(np.eye(4), (10, 4, 4)).copy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = m.evaluate_poses(est, ref, np.ones(10, bool))
+    assert out["ate_rel"] == pytest.approx(1.0, rel=1e-12)
+    assert np.isfinite(out["barf_trans_x100"]) and np.isfinite(out["rot_err_deg"])
+
+
+def test_without_reference_only_counts():
+    est = random_trajectory(np.random.default_rng(10), 4)
+    est[1] = np.nan
+    out = m.evaluate_poses(est, None)
+    assert out["n_registered"] == 3 and out["registration_rate"] == 0.75
+    assert all(out[key] is None for key in m.METRIC_KEYS if key not in ("n_registered", "registration_rate"))
+    with pytest.raises(ValueError):
+        m.rpe_pairs(np.ones(4, bool), delta=0)
