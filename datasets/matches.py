@@ -1,0 +1,156 @@
+"""Course SfM data (WPI RBE549, rbe549/<scene>): 1.png..N.png, calibration.txt (K), matchingI.txt.
+
+matchingI.txt lists features of image I (1-based) and their matches in later images:
+  line 1 (optional):  `nFeatures: N` -- N is NOT the number of lines that follow, so files are read to EOF
+  every other line:   `n r g b u v  j1 u1 v1  j2 u2 v2 ...` with n - 1 (j, u, v) triplets
+(u, v) are pixel coordinates (origin top-left) in image I, (u_k, v_k) the matching feature in image j_k.
+Some copies have CRLF line ends and no header; both are accepted. There are no reference poses.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from datasets.common import read_numbers, require_dir, require_file
+from datasets.imageio import IMAGE_SUFFIXES, read_image
+from harness.errors import HarnessError
+from harness.scene import PairMatches, Provenance, Scene
+
+_HEADER = re.compile(r"^\s*nFeatures\s*:\s*\d+\s*$", re.IGNORECASE)
+
+
+def _numbered_images(folder: Path) -> list[Path]:
+    """Images named <k>.<ext>, k = 1..N (numeric order, so 10.png follows 9.png)."""
+    found = {}
+    for p in folder.iterdir():
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit():
+            k = int(p.stem)
+            if k in found:
+                raise HarnessError(f"{folder}: two images numbered {k} ({found[k].name}, {p.name})")
+            found[k] = p
+    if not found:
+        raise HarnessError(f"{folder}: no numbered images (1.png, 2.png, ...) found")
+    missing = sorted(set(range(1, max(found) + 1)) - set(found))
+    if missing or min(found) != 1:
+        raise HarnessError(f"{folder}: images must be numbered 1..{max(found)}; missing {', '.join(map(str, missing))}")
+    return [found[k] for k in sorted(found)]
+
+
+def parse_matching_file(path: Path, image_id: int, n_images: int) -> dict[int, tuple[list, list, list]]:
+    """Parse matching<image_id>.txt -> {j (1-based): ([uv_i], [uv_j], [rgb])} for every image j it matches.
+
+    Raises HarnessError "<path>:<line>: expected ..., got ..." on the first malformed line.
+    """
+    out: dict[int, tuple[list, list, list]] = {}
+    with open(path, encoding="utf-8", errors="replace", newline=None) as fh:  # newline=None: CRLF -> \n
+        for lineno, line in enumerate(fh, 1):
+            tokens = line.split()
+            if not tokens:
+                continue
+            if lineno == 1 and _HEADER.match(line):
+                continue
+            where = f"{path}:{lineno}"
+            try:
+                values = [float(t) for t in tokens]
+            except ValueError:
+                bad = next(t for t in tokens if not _is_float(t))
+                raise HarnessError(f"{where}: expected numbers 'n r g b u v j u v ...', got '{bad}'") from None
+            if not all(np.isfinite(values)):
+                bad = tokens[int(np.argmin(np.isfinite(values)))]
+                raise HarnessError(f"{where}: expected finite numbers, got '{bad}'")
+            n = values[0]
+            if n != int(n) or n < 1:
+                raise HarnessError(f"{where}: expected a feature count n >= 1 first, got '{tokens[0]}'")
+            n = int(n)
+            expected = 6 + 3 * (n - 1)
+            if len(values) != expected:
+                raise HarnessError(
+                    f"{where}: expected {expected} numbers for n={n} (n r g b u v + {n - 1} x 'j u v'), got {len(values)}"
+                )
+            rgb = values[1:4]
+            if any(c != int(c) or not 0 <= c <= 255 for c in rgb):
+                raise HarnessError(f"{where}: expected r g b in 0..255, got {' '.join(tokens[1:4])}")
+            uv = values[4:6]
+            for k in range(n - 1):
+                j, u, v = values[6 + 3 * k: 9 + 3 * k]
+                if j != int(j) or not 1 <= j <= n_images or int(j) == image_id:
+                    raise HarnessError(
+                        f"{where}: expected an image id in 1..{n_images} other than {image_id}, got '{tokens[6 + 3 * k]}'"
+                    )
+                uv_i, uv_j, colors = out.setdefault(int(j), ([], [], []))
+                uv_i.append(uv)
+                uv_j.append((u, v))
+                colors.append(rgb)
+    return out
+
+
+def _is_float(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def load(path: Path) -> Scene:
+    """Load a course scene: images, one K for all (calibration.txt), matches {(i, j): PairMatches} (0-based, i < j).
+
+    world_from_cam is None and pose_quality "none".
+    """
+    folder = require_dir(path, "matches scene folder")
+    calib = folder / "calibration.txt"
+    require_file(calib, "calibration file")
+    k = read_numbers(calib, "calibration file")
+    if k.size != 9:
+        raise HarnessError(f"{calib}: expected 9 numbers (3x3 K), got {k.size}")
+    K = k.reshape(3, 3)
+    files = _numbered_images(folder)
+    n = len(files)
+
+    matching_files = sorted(folder.glob("matching*.txt"))
+    if not matching_files:
+        raise HarnessError(f"{folder}: no matching<I>.txt files")
+    collected: dict[tuple[int, int], tuple[list, list, list]] = {}
+    for mf in matching_files:
+        m = re.fullmatch(r"matching(\d+)\.txt", mf.name)
+        if not m:
+            continue
+        image_id = int(m.group(1))
+        if not 1 <= image_id <= n:
+            raise HarnessError(f"{mf}: refers to image {image_id}, but the folder has images 1..{n}")
+        for j, (uv_i, uv_j, colors) in parse_matching_file(mf, image_id, n).items():
+            a, b = image_id - 1, j - 1
+            if a > b:  # store pairs with i < j
+                a, b, uv_i, uv_j = b, a, uv_j, uv_i
+            acc = collected.setdefault((a, b), ([], [], []))
+            acc[0].extend(uv_i)
+            acc[1].extend(uv_j)
+            acc[2].extend(colors)
+
+    matches = {
+        pair: PairMatches(
+            uv_i=np.array(uv_i, dtype=np.float64).reshape(-1, 2),
+            uv_j=np.array(uv_j, dtype=np.float64).reshape(-1, 2),
+            colors=np.array(colors, dtype=np.uint8).reshape(-1, 3),
+        )
+        for pair, (uv_i, uv_j, colors) in sorted(collected.items())
+    }
+    images = [read_image(f) for f in files]
+    return Scene(
+        name=folder.name,
+        image_names=[f.name for f in files],
+        images=images,
+        K=np.repeat(K[None], n, axis=0),
+        world_from_cam=None,
+        provenance=Provenance(
+            format="matches",
+            path=str(folder),
+            pose_quality="none",
+            notes="given feature matches (with outliers); no reference poses",
+            params={"n_pairs": len(matches)},
+        ),
+        matches=matches,
+    )
