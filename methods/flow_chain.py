@@ -1,0 +1,175 @@
+"""The pipeline shared by the flow-based relative-pose methods (transnet, flow-essential).
+
+pairs -> dense flow per pair (methods/flow.py) -> relative pose per pair (the method's estimator) -> absolute poses by
+sequential chaining or a windowed pose graph (methods/posegraph.py) -> MethodResult, with per-pair evaluation against
+the reference poses when the scene has them, flow EPE when it has depth, and recording of every pair.
+
+Conventions: a pair (i, j) with i < j carries `i_from_j` (4, 4), the pose of camera j in camera i's frame
+(`world_from_cam[j] = world_from_cam[i] @ i_from_j`). Its translation is in units of the median scene depth seen by
+camera i (both methods use that unit, so relative translations from different pairs are comparable and the chain
+has a consistent, if approximate, scale; see `translation_unit` in the module docs of each method).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from harness.errors import HarnessError
+from harness.geometry import invert_pose, rotation_angle, rotation_angle_between
+from harness.method import MethodResult, StageTimer
+from harness.metrics import translation_direction_error_deg
+from methods.flow import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config
+from methods.posegraph import chain_poses, pose_graph, window_edges
+
+CHAIN_DEFAULTS: dict = {
+    "chain": "sequential",  # "sequential": the seed's chaining from one pose; "graph": windowed pose graph
+    "window": 3,  # graph: every pair (i, j) with 0 < j - i <= window is an edge
+    "anchor": "reference",  # first camera's pose: "reference" (the scene's first reference pose) or "identity"
+    "flow_epe": True,  # measure flow end-point error against ground-truth flow where the scene has depth
+    **FLOW_DEFAULTS,
+}
+
+
+@dataclass
+class PairEstimate:
+    """Relative poses for E pairs: i_from_j (E, 4, 4) (NaN rows: failed), weights (E,) for the graph, extras."""
+
+    i_from_j: np.ndarray
+    weights: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+def check_chain_config(config: dict) -> None:
+    if config["chain"] not in ("sequential", "graph"):
+        raise HarnessError(f"chain: '{config['chain']}' is not one of sequential, graph")
+    if config["anchor"] not in ("reference", "identity"):
+        raise HarnessError(f"anchor: '{config['anchor']}' is not one of reference, identity")
+    if int(config["window"]) < 1:
+        raise HarnessError(f"window: {config['window']} must be >= 1")
+    try:
+        flow_config(config)
+    except ValueError as exc:
+        raise HarnessError(str(exc)) from None
+
+
+def pairs_for(n: int, chain: str, window: int) -> np.ndarray:
+    """(E, 2) pairs: consecutive ones for the sequential chain, all within `window` for the graph."""
+    return window_edges(n, 1 if chain == "sequential" else window)
+
+
+def _ground_truth_flow(scene, i: int, j: int):
+    if scene.depth is None or scene.world_from_cam is None:
+        return None
+    from datasets.synthetic import gt_flow
+
+    return gt_flow(scene, i, j)
+
+
+def run_flow_chain(
+    scene,
+    recorder,
+    config: dict,
+    estimate: Callable[[list[tuple[int, int]], list[np.ndarray]], PairEstimate],
+    timer: StageTimer,
+) -> MethodResult:
+    """Run the pipeline on `scene` with `estimate(pairs, flows) -> PairEstimate` (flows (H_i, W_i, 2) per pair)."""
+    check_chain_config(config)
+    n = scene.n_images
+    if n < 2:
+        return MethodResult(np.eye(4)[None].repeat(n, 0), np.ones(n, bool), time_s=timer.times)
+    for i in range(1, n):
+        if scene.images[i].shape != scene.images[0].shape:
+            raise HarnessError(f"{scene.name}: images differ in size; flow methods need one image size")
+    pairs = pairs_for(n, config["chain"], int(config["window"]))
+    has_ref = scene.world_from_cam is not None
+
+    flows, epe = [], []
+    with timer("flow"):
+        for i, j in pairs:
+            flows.append(dense_flow(scene.images[i], scene.images[j], config))
+    if config["flow_epe"]:
+        with timer("flow_epe"):
+            for (i, j), flow in zip(pairs, flows):
+                gt = _ground_truth_flow(scene, int(i), int(j))
+                if gt is not None:
+                    epe.append(endpoint_error(flow, gt[0], gt[1]))
+    with timer("pose"):
+        est = estimate([(int(i), int(j)) for i, j in pairs], flows)
+
+    anchor_pose = scene.world_from_cam[0] if (has_ref and config["anchor"] == "reference") else np.eye(4)
+    rel = est.i_from_j.copy()
+    ok = np.isfinite(rel).reshape(len(rel), -1).all(1)
+    with timer("chain"):
+        if config["chain"] == "sequential":
+            # a failed pair keeps the chain going with the identity step (a counted failure, not a break)
+            steps = np.where(ok[:, None, None], rel, np.eye(4))
+            world_from_cam = chain_poses(anchor_pose, steps)
+            registered = np.ones(n, bool)
+        else:
+            world_from_cam, registered = pose_graph(n, pairs[ok], rel[ok], est.weights[ok], anchor=0,
+                                                    anchor_world_from_cam=anchor_pose)
+
+    stats: dict = {"n_pairs": int(len(pairs)), "n_pairs_failed": int((~ok).sum()), **est.stats}
+    if epe:
+        stats["flow_epe_mean_px"] = float(np.mean([e["epe_mean"] for e in epe]))
+        stats["flow_epe_median_px"] = float(np.median([e["epe_median"] for e in epe]))
+        stats["flow_outlier_3px"] = float(np.mean([e["outlier_3px"] for e in epe]))
+    rot_err = tdir_err = None
+    if has_ref:
+        ref_rel = np.stack([invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] for i, j in pairs])
+        rot_err = np.full(len(pairs), np.nan)
+        tdir_err = np.full(len(pairs), np.nan)
+        rot_err[ok] = np.degrees(rotation_angle_between(rel[ok, :3, :3], ref_rel[ok, :3, :3]))
+        tdir_err[ok] = translation_direction_error_deg(rel[ok, :3, 3], ref_rel[ok, :3, 3])
+        consecutive = pairs[:, 1] == pairs[:, 0] + 1
+        for tag, sel in (("", ok), ("_consecutive", ok & consecutive)):
+            if sel.any():
+                stats[f"pair_rot_err_deg_mean{tag}"] = float(np.nanmean(rot_err[sel]))
+                stats[f"pair_rot_err_deg_median{tag}"] = float(np.nanmedian(rot_err[sel]))
+                stats[f"pair_tdir_err_deg_mean{tag}"] = float(np.nanmean(tdir_err[sel]))
+                stats[f"pair_tdir_err_deg_median{tag}"] = float(np.nanmedian(tdir_err[sel]))
+        stats["pair_ref_rot_deg_mean"] = float(np.degrees(rotation_angle(ref_rel[:, :3, :3])).mean())
+
+    _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, rot_err, tdir_err, epe)
+    return MethodResult(world_from_cam, registered, stats=stats, time_s=timer.times)
+
+
+def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, rot_err, tdir_err, epe) -> None:
+    """Each pair's flow and relative poses at frame j; the chained trajectory growing along `frame`."""
+    n = scene.n_images
+    sizes = [scene.image_size(k) for k in range(n)]
+    has_ref = scene.world_from_cam is not None
+    by_frame: dict[int, list[int]] = {}
+    for e, (_, j) in enumerate(pairs):
+        by_frame.setdefault(int(j), []).append(e)
+    for k in range(n):
+        recorder.set_frame(k)
+        for e in by_frame.get(k, []):
+            i, j = int(pairs[e][0]), int(pairs[e][1])
+            recorder.log_flow(i, j, flows[e], image=scene.images[i])
+            msg = f"pair {i}->{j}: "
+            if ok[e]:
+                pred = rel[e]
+                msg += (f"pred rot {np.degrees(rotation_angle(pred[:3, :3])):.2f} deg, "
+                        f"t_ij {np.array2string(pred[:3, 3], precision=3)}")
+                if j == i + 1:
+                    recorder.log_scalar("pair/pred_rot_deg", float(np.degrees(rotation_angle(pred[:3, :3]))))
+            else:
+                msg += "failed"
+            if has_ref:
+                ref = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j]
+                msg += (f"; ref rot {np.degrees(rotation_angle(ref[:3, :3])):.2f} deg, "
+                        f"t_ij {np.array2string(ref[:3, 3], precision=3)}")
+                if j == i + 1:
+                    recorder.log_scalar("pair/ref_rot_deg", float(np.degrees(rotation_angle(ref[:3, :3]))))
+                    if ok[e]:
+                        recorder.log_scalar("pair/rot_err_deg", float(rot_err[e]))
+                        recorder.log_scalar("pair/tdir_err_deg", float(tdir_err[e]))
+            recorder.log_text(msg)
+        upto = registered & (np.arange(n) <= k)
+        recorder.log_cameras(world_from_cam, scene.K, sizes, upto)
+    if epe:
+        recorder.log_text("flow EPE (mean over pairs) %.3f px" % float(np.mean([x["epe_mean"] for x in epe])))

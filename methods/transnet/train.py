@@ -1,0 +1,264 @@
+"""Training loop for TransformationNet: `harness train transnet` calls `main(config, out_dir, device, seed, recorder)`.
+
+Data: pairs from many synthetic scenes rendered on the fly by datasets.synthetic (different seeds and trajectories;
+exact relative poses), optionally plus real scenes (`real_train`); validation on held-out synthetic scenes (seeds
+disjoint from training) and optionally on real scenes (`real_val`, e.g. fern: its reference poses are COLMAP's).
+Curves go to the recorder along `step` (metrics/train/*, metrics/val/*). The checkpoint (`transnet.pt`, plus a
+`transnet.json` sidecar) carries the model config, the training config and the data provenance.
+
+Loss (seed: "MSE loss between the true value and the estimated value" on [R, t]):
+  rot_loss "mse":      mean over the 9 entries of (R_pred - R)^2 (rot_repr "matrix"), weighted by rot_weight;
+  rot_loss "geodesic": angle(R_pred, R)^2 [rad^2] (rot_repr "6d"), weighted by rot_weight;
+  trans_loss "mse":    mean over 3 of (t_pred - t / t_scale)^2 (t in median-depth units of camera i);
+  trans_loss "direction": |t_pred / |t_pred| - t / |t||^2 on pairs with non-zero translation (up to scale; the run
+                       then takes the scale from the known first pair or gives unit steps, see method.py).
+The seed weights R and t equally (rot_weight 1); 9 rotation entries that barely leave the identity then contribute
+little, so the presets weight rotation up.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from methods.flow import FLOW_DEFAULTS
+from methods.transnet.data import AUG_DEFAULTS, PairPool, batch_arrays, build_pool
+from methods.transnet.model import MODEL_DEFAULTS
+
+TRAIN_DEFAULTS: dict = {
+    **MODEL_DEFAULTS,
+    **AUG_DEFAULTS,
+    **FLOW_DEFAULTS,
+    "t_scale": 0.4,  # network translation output 1.0 = 0.4 x median depth of camera i
+    "rot_weight": 30.0,
+    "rot_loss": "mse",  # "mse" (with rot_repr matrix) | "geodesic" (with rot_repr 6d)
+    "trans_loss": "mse",  # "mse" | "direction"
+    "train_scenes": 24,  # synthetic scenes per trajectory kind listed in `trajectories`, seeds 10000 + k
+    "val_scenes": 2,  # held-out synthetic scenes per kind, seeds 90000 + k
+    "trajectories": "forward,walk,orbit",
+    "scene_views": 10,  # views per synthetic scene (orbit scenes get 4x, so steps stay ~9-10 degrees)
+    "scene_width": 160,
+    "scene_height": 120,
+    "scene_supersample": 1,
+    "max_gap": 3,  # pairs (i, j) with |i - j| <= max_gap, both directions
+    "real_train": "",  # comma-separated real dataset names added to training (e.g. other LLFF scenes)
+    "real_val": "fern",  # comma-separated real dataset names for validation (skipped if not found)
+    "steps": 3000,
+    "batch": 32,
+    "lr": 2e-3,
+    "weight_decay": 1e-4,
+    "val_every": 250,
+    "threads": 0,  # torch CPU threads (0: leave torch's default)
+}
+
+TRAIN_PRESETS: dict[str, dict] = {
+    # about 15-20 min on 2 (shared) CPU cores: ~4 min rendering 72+6 small scenes, the rest training
+    "cpu": {**TRAIN_DEFAULTS},
+    "gpu": {**TRAIN_DEFAULTS, "train_scenes": 80, "scene_width": 256, "scene_height": 192, "steps": 20000,
+            "batch": 128, "val_every": 1000, "width": 24},
+    # tests: seconds
+    "tiny": {**TRAIN_DEFAULTS, "train_scenes": 1, "val_scenes": 1, "trajectories": "forward", "scene_views": 4,
+             "scene_width": 64, "scene_height": 48, "steps": 6, "batch": 4, "val_every": 3, "real_val": "",
+             "width": 8, "max_gap": 2},
+}
+
+
+def scene_specs(cfg: dict, split: str) -> list[dict]:
+    """Synthetic scene specs (dataset + loader options) for split "train" or "val" (disjoint seed ranges)."""
+    n = int(cfg["train_scenes"] if split == "train" else cfg["val_scenes"])
+    base = 10000 if split == "train" else 90000
+    specs = []
+    for kind in [k.strip() for k in str(cfg["trajectories"]).split(",") if k.strip()]:
+        for k in range(n):
+            views = int(cfg["scene_views"]) * (4 if kind == "orbit" else 1)
+            specs.append({"dataset": f"synthetic-{kind}",
+                          "options": {"n_views": views, "seed": base + k, "width": int(cfg["scene_width"]),
+                                      "height": int(cfg["scene_height"]),
+                                      "supersample": int(cfg["scene_supersample"]), "n_points": 0}})
+    return specs
+
+
+def _real_specs(names: str) -> list[dict]:
+    return [{"dataset": n.strip(), "options": {}} for n in str(names).split(",") if n.strip()]
+
+
+def compute_loss(out: dict, targets, cfg: dict):
+    """(total, parts dict) for network outputs and target i_from_j (B, 4, 4) torch tensors."""
+    import torch
+
+    R_t = targets[:, :3, :3]
+    t_t = targets[:, :3, 3] / float(cfg["t_scale"])
+    if cfg["rot_loss"] == "geodesic":
+        from methods.transnet.model import geodesic_angle
+
+        rot = (geodesic_angle(out["R"], R_t) ** 2).mean()
+    else:
+        rot = ((out["R"] - R_t) ** 2).mean()
+    if cfg["trans_loss"] == "direction":
+        norm = t_t.norm(dim=1)
+        moving = norm > 1e-6
+        if moving.any():
+            d_p = torch.nn.functional.normalize(out["t"][moving], dim=1)
+            d_t = t_t[moving] / norm[moving, None]
+            trans = ((d_p - d_t) ** 2).sum(1).mean()
+        else:
+            trans = out["t"].sum() * 0.0
+    else:
+        trans = ((out["t"] - t_t) ** 2).mean()
+    total = float(cfg["rot_weight"]) * rot + trans
+    return total, {"rot": float(rot.detach()), "trans": float(trans.detach())}
+
+
+def evaluate_pool(model, pool: PairPool, cfg: dict, device: str, batch: int = 256) -> dict:
+    """Validation metrics on a pool (no augmentation): loss, rotation error [deg], translation direction [deg]."""
+    import torch
+
+    from harness.geometry import project_rotation, rotation_angle_between
+    from harness.metrics import translation_direction_error_deg
+
+    model.eval()
+    losses, rot_err, tdir = [], [], []
+    with torch.no_grad():
+        for s in range(0, len(pool), batch):
+            idx = np.arange(s, min(len(pool), s + batch))
+            f, K, tg = batch_arrays(pool, idx, None, None)
+            out = model(torch.from_numpy(f).to(device), torch.from_numpy(K).to(device))
+            loss, _ = compute_loss(out, torch.from_numpy(tg).float().to(device), cfg)
+            losses.append(float(loss) * len(idx))
+            R = project_rotation(out["R"].double().cpu().numpy())
+            rot_err.append(np.degrees(rotation_angle_between(R, tg[:, :3, :3])))
+            tdir.append(translation_direction_error_deg(out["t"].double().cpu().numpy(), tg[:, :3, 3]))
+    model.train()
+    rot_err, tdir = np.concatenate(rot_err), np.concatenate(tdir)
+    return {"loss": float(np.sum(losses) / len(pool)), "rot_err_deg_median": float(np.median(rot_err)),
+            "tdir_err_deg_median": float(np.nanmedian(tdir)), "n_pairs": len(pool)}
+
+
+def _load_scene_fn():
+    from harness.registry import load_scene
+
+    return load_scene
+
+
+def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
+    """Train TransformationNet; returns the checkpoint path (out_dir / "transnet.pt").
+
+    config: TRAIN_PRESETS entry merged with user overrides (unknown keys are rejected by the caller).
+    recorder: harness.recording.Recorder (or one with path None); curves along `step`.
+    """
+    import torch
+
+    from harness.errors import HarnessError
+    from methods.transnet.model import TransformationNet, count_parameters
+
+    cfg = {**TRAIN_DEFAULTS, **config}
+    unknown = set(config) - set(TRAIN_DEFAULTS)
+    if unknown:
+        raise HarnessError(f"train transnet: unknown keys {', '.join(sorted(unknown))}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if int(cfg["threads"]) > 0:
+        torch.set_num_threads(int(cfg["threads"]))
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    load_scene = _load_scene_fn()
+    work_wh = (int(cfg["work_w"]), int(cfg["work_h"]))
+    t0 = time.perf_counter()
+
+    def progress(tag):
+        return lambda k, n: recorder.log_text(f"{tag}: rendered and flowed {k}/{n} scenes")
+
+    train_specs = scene_specs(cfg, "train") + _real_specs(cfg["real_train"])
+    pool = build_pool(train_specs, work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("train"))
+    val_pool = build_pool(scene_specs(cfg, "val"), work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("val"))
+    real_val = []
+    for spec in _real_specs(cfg["real_val"]):
+        try:
+            real_val.append((spec["dataset"], build_pool([spec], work_wh, cfg, 1, load_scene)))
+        except HarnessError as exc:  # a real scene that is not there is skipped, and said so
+            recorder.log_text(f"real_val {spec['dataset']} skipped: {exc}", level="WARN")
+    t_data = time.perf_counter() - t0
+
+    model = TransformationNet({k: cfg[k] for k in MODEL_DEFAULTS}).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=float(cfg["lr"]), weight_decay=float(cfg["weight_decay"]))
+    steps = int(cfg["steps"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(cfg["lr"]), total_steps=max(steps, 1),
+                                                pct_start=0.1)
+    history = []
+    t1 = time.perf_counter()
+    # every dataset kind (synthetic-forward, -walk, -orbit, each real scene) is drawn equally often: orbit scenes
+    # have 4x the views and would otherwise dominate the pairs
+    kinds = np.array([train_specs[s]["dataset"] for s in pool.scene_ids])
+    _, kind_idx, kind_count = np.unique(kinds, return_inverse=True, return_counts=True)
+    draw_p = 1.0 / kind_count[kind_idx]
+    draw_p /= draw_p.sum()
+    for step in range(1, steps + 1):
+        idx = rng.choice(len(pool), int(cfg["batch"]), p=draw_p)
+        f, K, tg = batch_arrays(pool, idx, rng, cfg)
+        out = model(torch.from_numpy(f).to(device), torch.from_numpy(K).to(device))
+        loss, parts = compute_loss(out, torch.from_numpy(tg).float().to(device), cfg)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        sched.step()
+        recorder.set_step(step)
+        if step % 10 == 0 or step == 1:
+            recorder.log_scalar("train/loss", float(loss.detach()))
+            recorder.log_scalar("train/rot_loss", parts["rot"])
+            recorder.log_scalar("train/trans_loss", parts["trans"])
+        if step % int(cfg["val_every"]) == 0 or step == steps:
+            val = evaluate_pool(model, val_pool, cfg, device)
+            entry = {"step": step, "train_loss": float(loss.detach()), "val": val, "elapsed_s": time.perf_counter() - t1}
+            for name, vp in real_val:
+                entry[f"val_{name}"] = evaluate_pool(model, vp, cfg, device)
+            history.append(entry)
+            for key, v in val.items():
+                if key != "n_pairs":
+                    recorder.log_scalar(f"val/{key}", v)
+            for name, _ in real_val:
+                for key, v in entry[f"val_{name}"].items():
+                    if key != "n_pairs":
+                        recorder.log_scalar(f"val_{name}/{key}", v)
+            recorder.log_text(f"step {step}: train {float(loss.detach()):.4f} val {val['loss']:.4f} "
+                              f"rot {val['rot_err_deg_median']:.2f} deg tdir {val['tdir_err_deg_median']:.1f} deg")
+    t_train = time.perf_counter() - t1
+
+    from harness.runner import versions
+
+    model = model.cpu().eval()
+    provenance = {
+        "train_scenes": train_specs, "val_scenes": scene_specs(cfg, "val"), "real_val": [n for n, _ in real_val],
+        "n_train_pairs": len(pool), "n_val_pairs": len(val_pool), "seed": seed, "device": device,
+        "time_s": {"data": t_data, "train": t_train}, "versions": versions(),
+        "generator": "datasets.synthetic (exact poses)", "n_parameters": count_parameters(model),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    ckpt = {"state_dict": {k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()},
+            "model_config": model.config, "train_config": cfg, "provenance": provenance, "history": history,
+            "format": "transnet-v1 (float16 weights)"}
+    path = out_dir / "transnet.pt"
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+    meta = {k: ckpt[k] for k in ("model_config", "train_config", "provenance", "history", "format")}
+    json_path = path.with_suffix(".json")
+    tmp_json = json_path.with_suffix(".json.tmp")
+    tmp_json.write_text(json.dumps(meta, indent=1, default=str))
+    tmp_json.replace(json_path)
+    return path
+
+
+def load_checkpoint(path: Path, device: str = "cpu"):
+    """(model in eval mode on device, checkpoint dict) from a transnet.pt."""
+    import torch
+
+    from methods.transnet.model import TransformationNet
+
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    model = TransformationNet(ckpt["model_config"])
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
+    return model.to(device).eval(), ckpt

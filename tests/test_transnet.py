@@ -1,0 +1,151 @@
+"""Tests for methods/transnet (network, data augmentation, training, checkpoint, method) and methods/flow_chain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from harness.geometry import invert_pose, is_rotation, make_pose, so3_exp  # noqa: E402
+from harness.method import StageTimer  # noqa: E402
+from harness.metrics import evaluate_poses  # noqa: E402
+from harness.recording import Recorder  # noqa: E402
+from harness.registry import load_scene  # noqa: E402
+from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain  # noqa: E402
+from methods.transnet.data import augment, flow_normalised  # noqa: E402
+from methods.transnet.model import TransformationNet, count_parameters  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_scene():
+    return load_scene("synthetic-forward", options={"n_views": 5, "seed": 7, "width": 96, "height": 72,
+                                                    "supersample": 1, "n_points": 0})
+
+
+@pytest.mark.parametrize("rot_repr", ["matrix", "6d"])
+def test_model_shapes_and_ranges(rot_repr):
+    model = TransformationNet({"rot_repr": rot_repr, "width": 8}).eval()
+    flow = torch.randn(3, 2, 48, 64) * 0.02
+    K = torch.tensor([[55.0, 0, 31.5], [0, 55.0, 23.5], [0, 0, 1]]).repeat(3, 1, 1)
+    out = model(flow, K)
+    assert out["t"].shape == (3, 3) and out["R"].shape == (3, 3, 3)
+    assert out["residual"].shape == flow.shape
+    assert out["t"].abs().max() < 1.0  # tanh output
+    if rot_repr == "6d":
+        assert is_rotation(out["R"].detach().double().numpy(), atol=1e-5)
+    else:  # initialised at (tanh(2/T) x) identity: the projection is exactly the identity
+        from harness.geometry import project_rotation
+
+        assert np.allclose(project_rotation(out["R"].detach().double().numpy()), np.eye(3), atol=1e-5)
+
+
+def test_default_network_is_small():
+    model = TransformationNet()
+    assert count_parameters(model) * 2 < 1_000_000  # float16 checkpoint well under 2 MB
+
+
+def _plane_flow(K, w, h, i_from_j, depth=4.0):
+    """Exact flow i -> j of a fronto-parallel plane at z = depth in camera i."""
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T
+    P = rays * depth
+    j_from_i = invert_pose(i_from_j)
+    Pj = P @ j_from_i[:3, :3].T + j_from_i[:3, 3]
+    uv = Pj @ K.T
+    uv = uv[..., :2] / uv[..., 2:]
+    return (uv - np.stack([xs, ys], -1)).astype(np.float32)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_augmentation_keeps_flow_and_label_consistent(seed):
+    """Augmented flow must be the exact flow of the augmented label (plane scene, so the flow is known)."""
+    w, h = 64, 48
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    rel = make_pose(so3_exp(np.array([0.01, -0.02, 0.015])), np.array([0.1, -0.05, 0.2]))
+    flow = _plane_flow(K, w, h, rel)
+    cfg = {"aug_prob": 1.0, "aug_roll_deg": 5.0, "aug_shift_frac": 0.05, "aug_pure_prob": 0.0,
+           "aug_mirror_prob": 0.5}
+    rng = np.random.default_rng(seed)
+    f2, K2, rel2 = augment(flow, K, rel, rng, cfg)
+    assert not np.allclose(rel2, rel)
+    expected = _plane_flow(K2, w, h, rel2)
+    assert np.abs(f2 - expected).max() < 1e-3
+    pure = augment(flow, K, rel, np.random.default_rng(seed), {**cfg, "aug_pure_prob": 1.0})
+    assert np.allclose(pure[2][:3, 3], 0) and np.abs(pure[0] - _plane_flow(pure[1], w, h, pure[2])).max() < 1e-3
+
+
+def test_flow_normalised_divides_by_focal():
+    flow = np.ones((4, 5, 2), np.float32)
+    K = np.array([[2.0, 0, 2], [0, 4.0, 1.5], [0, 0, 1]])
+    out = flow_normalised(flow, K)
+    assert out.shape == (2, 4, 5) and np.allclose(out[0], 0.5) and np.allclose(out[1], 0.25)
+
+
+def test_train_checkpoint_round_trip(tmp_path):
+    from methods.transnet.train import TRAIN_PRESETS, load_checkpoint, main
+
+    path = main(dict(TRAIN_PRESETS["tiny"]), tmp_path, "cpu", 0, Recorder(None, method="transnet"))
+    assert path.is_file() and path.with_suffix(".json").is_file()
+    model, ckpt = load_checkpoint(path)
+    assert ckpt["model_config"]["width"] == TRAIN_PRESETS["tiny"]["width"]
+    assert ckpt["train_config"]["steps"] == TRAIN_PRESETS["tiny"]["steps"]
+    assert ckpt["provenance"]["train_scenes"][0]["dataset"] == "synthetic-forward"
+    assert ckpt["history"] and "val" in ckpt["history"][-1]
+    model2, _ = load_checkpoint(path)
+    x = torch.randn(2, 2, 48, 64) * 0.02
+    K = torch.tensor([[55.0, 0, 31.5], [0, 55.0, 23.5], [0, 0, 1]]).repeat(2, 1, 1)
+    with torch.no_grad():
+        assert torch.equal(model(x, K)["R"], model2(x, K)["R"])
+
+
+@pytest.mark.parametrize("chain", ["sequential", "graph"])
+def test_transnet_method_reduced_run(tiny_scene, chain):
+    from methods.transnet.method import DEFAULT_CHECKPOINT, TransNet
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("no shipped default checkpoint")
+    method = TransNet({"chain": chain, "window": 2, "flow_max_side": 96}, "cpu", 0)
+    result = method.run(tiny_scene, Recorder(None, method="transnet"))
+    assert result.world_from_cam.shape == (5, 4, 4) and result.registered.all()
+    assert np.allclose(result.world_from_cam[0], tiny_scene.world_from_cam[0])  # anchored at the known pose
+    assert is_rotation(result.world_from_cam[:, :3, :3], atol=1e-6)
+    for key in ("pair_rot_err_deg_mean", "pair_tdir_err_deg_mean", "flow_epe_mean_px", "net_ms_per_pair"):
+        assert np.isfinite(result.stats[key]), key
+    assert {"flow", "pose", "chain"} <= set(result.time_s)
+
+
+def test_flow_essential_reduced_run(tiny_scene):
+    from methods.flow_essential import FlowEssential
+
+    method = FlowEssential({"chain": "graph", "window": 2, "flow_max_side": 96, "min_inliers": 15}, "cpu", 0)
+    result = method.run(tiny_scene, Recorder(None, method="flow-essential"))
+    assert result.registered.all()
+    assert result.stats["pair_rot_err_deg_median"] < 1.0  # exact synthetic scene: RANSAC on flow is accurate
+    assert result.stats["pair_tdir_err_deg_median"] < 15.0
+
+
+def test_chain_graph_beats_sequential_with_known_noise(tiny_scene):
+    """run_flow_chain with an estimator = reference relative poses + independent noise: the graph drifts less."""
+    scene = load_scene("synthetic-forward", options={"n_views": 16, "seed": 3, "width": 32, "height": 24,
+                                                     "supersample": 1, "n_points": 0})
+    ratios = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+
+        def estimate(pairs, flows):
+            rel = []
+            for i, j in pairs:
+                ref = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j]
+                step = np.linalg.norm(ref[:3, 3])
+                rel.append(make_pose(ref[:3, :3] @ so3_exp(rng.normal(0, np.deg2rad(0.5), 3)),
+                                     ref[:3, 3] + rng.normal(0, 0.3 * step / (j - i), 3)))
+            return PairEstimate(np.stack(rel), np.ones(len(pairs)))
+
+        ate = {}
+        for chain in ("sequential", "graph"):
+            cfg = {**CHAIN_DEFAULTS, "chain": chain, "window": 4, "flow_epe": False, "flow_max_side": 32}
+            res = run_flow_chain(scene, Recorder(None, method="t"), cfg, estimate, StageTimer())
+            ate[chain] = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rmse"]
+        ratios.append(ate["graph"] / ate["sequential"])
+    assert np.mean(ratios) < 0.6, ratios
