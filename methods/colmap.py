@@ -1,0 +1,296 @@
+"""COLMAP baselines through pycolmap: incremental SfM ("colmap") and global SfM ("glomap").
+
+Both share one front end: the scene's images are written as PNG to a temporary workspace, SIFT features are
+extracted on the CPU with the scene's known intrinsics (PINHOLE, one COLMAP camera per distinct K), all pairs
+are matched exhaustively with geometric verification, and the mapper runs with the intrinsics held fixed.
+The largest reconstruction is returned; images it does not contain are unregistered.
+
+Pixel convention: COLMAP puts the centre of the top-left pixel at (0.5, 0.5), the harness at (0, 0), so
+cx_colmap = cx + 0.5 (likewise cy) and COLMAP keypoints are shifted by -0.5 before they are logged.
+Written against pycolmap 4.2.1 (image.cam_from_world() is a method there; options live in
+FeatureExtractionOptions / FeatureMatchingOptions / IncrementalPipelineOptions / GlobalPipelineOptions).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from harness.geometry import invert_pose, make_pose
+from harness.method import MethodResult, StageTimer
+
+# COLMAP pixel (0.5, 0.5) is the centre of the top-left pixel; the harness puts it at (0, 0).
+COLMAP_PIXEL_OFFSET = 0.5
+
+_COMMON_DEFAULT = {
+    "max_num_features": 8192,  # SIFT features per image
+    "max_image_size": -1,  # -1: full resolution; else downscale inside COLMAP (intrinsics follow)
+    "num_threads": -1,  # -1: all cores
+    "max_ratio": 0.8,  # Lowe ratio test
+    "max_error_px": 4.0,  # RANSAC threshold of two-view verification
+    "min_num_inliers": 15,  # verified pair needs this many inliers
+    "n_keypoint_images": 3,  # how many images' keypoints to log to the recording
+    "verbose": False,  # show COLMAP's INFO log on stderr
+}
+
+
+def _group_by_intrinsics(K: np.ndarray, sizes_wh: list[tuple[int, int]]) -> list[list[int]]:
+    """Indices of images sharing the same K (to 1e-9 px) and image size, in order of first appearance."""
+    groups: list[list[int]] = []
+    keys: list[tuple] = []
+    for i, (k, wh) in enumerate(zip(K, sizes_wh)):
+        key = (tuple(np.round(k[:2].ravel(), 9)), wh)
+        if key in keys:
+            groups[keys.index(key)].append(i)
+        else:
+            keys.append(key)
+            groups.append([i])
+    return groups
+
+
+def colmap_params_from_K(K: np.ndarray) -> np.ndarray:
+    """PINHOLE params (fx, fy, cx, cy) in COLMAP's pixel convention from a harness K (3, 3)."""
+    return np.array(
+        [K[0, 0], K[1, 1], K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET], dtype=np.float64
+    )
+
+
+def world_from_cam_from_rigid3d(cam_from_world) -> np.ndarray:
+    """pycolmap Rigid3d cam_from_world -> harness world_from_cam (4, 4)."""
+    m = np.asarray(cam_from_world.matrix(), dtype=np.float64)  # (3, 4) [R | t], x_cam = R X + t
+    return invert_pose(make_pose(m[:, :3], m[:, 3]))
+
+
+class _ColmapBase:
+    """Shared front end (workspace, features, matching) and result conversion."""
+
+    name = "colmap-base"
+    description = ""
+    presets: dict[str, dict] = {}
+
+    def __init__(self, config: dict, device: str = "cpu", seed: int = 0) -> None:
+        self.config = {**self.presets["default"], **(config or {})}
+        self.device = device
+        self.seed = int(seed)
+
+    # -- to be provided by subclasses
+    def _map(self, pycolmap, db_path: Path, image_dir: Path, out_dir: Path, threads: int) -> dict:
+        raise NotImplementedError
+
+    def run(self, scene, recorder=None) -> MethodResult:
+        import pycolmap
+
+        rec = recorder if recorder is not None else _NullRecorder()
+        cfg = self.config
+        n = len(scene.images)
+        timer = StageTimer()
+        threads = int(cfg["num_threads"])
+        if threads <= 0:
+            threads = os.cpu_count() or 1
+        pycolmap.set_random_seed(self.seed)
+        # COLMAP logs every step at INFO; keep stderr for warnings unless asked (restored below).
+        old_level = pycolmap.logging.minloglevel
+        if not cfg["verbose"]:
+            pycolmap.logging.minloglevel = 1
+        sizes_wh = [(int(im.shape[1]), int(im.shape[0])) for im in scene.images]
+        workspace = Path(tempfile.mkdtemp(prefix=f"harness_{self.name}_"))
+        try:
+            image_dir = workspace / "images"
+            image_dir.mkdir()
+            out_dir = workspace / "sparse"
+            out_dir.mkdir()
+            db_path = workspace / "database.db"
+            # Names inside the workspace are index-based, so odd or duplicate scene names cannot collide.
+            names = [f"{i:05d}.png" for i in range(n)]
+            index_of = {nm: i for i, nm in enumerate(names)}
+            import cv2
+
+            for nm, im in zip(names, scene.images):
+                cv2.imwrite(str(image_dir / nm), np.ascontiguousarray(im[..., ::-1]))
+            rec.log_text(f"{self.name}: {n} images written to workspace")
+
+            with timer("features"):
+                extraction = pycolmap.FeatureExtractionOptions()
+                extraction.num_threads = threads
+                extraction.use_gpu = False
+                extraction.max_image_size = int(cfg["max_image_size"])
+                extraction.sift.max_num_features = int(cfg["max_num_features"])
+                # Import first, in a fixed order, so image and camera ids do not depend on which extraction
+                # thread finishes first (the mappers' choices depend on the ids). SINGLE within one call:
+                # the images of this K share one camera.
+                pycolmap.Database.open(db_path).close()  # creates the empty database
+                for group in _group_by_intrinsics(scene.K, sizes_wh):
+                    reader = pycolmap.ImageReaderOptions()
+                    reader.camera_model = "PINHOLE"
+                    reader.camera_params = ",".join(f"{v:.17g}" for v in colmap_params_from_K(scene.K[group[0]]))
+                    pycolmap.import_images(
+                        db_path,
+                        image_dir,
+                        camera_mode=pycolmap.CameraMode.SINGLE,
+                        image_names=[names[i] for i in group],
+                        options=reader,
+                    )
+                pycolmap.extract_features(
+                    db_path,
+                    image_dir,
+                    image_names=names,
+                    extraction_options=extraction,
+                    device=pycolmap.Device.cpu,
+                )
+            rec.log_text(f"{self.name}: features extracted in {timer.times['features']:.1f} s")
+            self._log_keypoints(pycolmap, db_path, index_of, rec)
+
+            with timer("matching"):
+                matching = pycolmap.FeatureMatchingOptions()
+                matching.num_threads = threads
+                matching.use_gpu = False
+                matching.sift.max_ratio = float(cfg["max_ratio"])
+                verification = pycolmap.TwoViewGeometryOptions()
+                verification.min_num_inliers = int(cfg["min_num_inliers"])
+                verification.ransac.max_error = float(cfg["max_error_px"])
+                verification.ransac.random_seed = self.seed
+                pycolmap.match_exhaustive(
+                    db_path,
+                    matching_options=matching,
+                    verification_options=verification,
+                    device=pycolmap.Device.cpu,
+                )
+            with pycolmap.Database.open(db_path) as db:
+                n_pairs = db.num_verified_image_pairs()
+            rec.log_text(f"{self.name}: {n_pairs} verified pairs in {timer.times['matching']:.1f} s")
+
+            with timer("mapping"):
+                try:
+                    models = self._map(pycolmap, db_path, image_dir, out_dir, threads)
+                except Exception as exc:  # COLMAP signals "nothing reconstructed" in several ways
+                    models = {}
+                    rec.log_text(f"{self.name}: mapping failed: {exc}", level="WARN")
+            if not models:
+                rec.log_text(f"{self.name}: no reconstruction", level="WARN")
+                result = MethodResult.empty(n)
+                result.stats = {"n_models": 0, "n_points": 0, "n_verified_pairs": int(n_pairs),
+                                "failure": "no reconstruction"}
+                result.time_s = dict(timer.times)
+                return result
+            recon = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+            result = self._result_from_reconstruction(recon, index_of, scene.K)
+            result.stats["n_models"] = len(models)
+            result.stats["n_verified_pairs"] = int(n_pairs)
+            result.time_s = dict(timer.times)
+        finally:
+            shutil.rmtree(workspace, ignore_errors=True)
+            pycolmap.logging.minloglevel = old_level
+
+        rec.log_text(
+            f"{self.name}: registered {int(result.registered.sum())}/{n} images, "
+            f"{result.stats['n_points']} points, reprojection error {result.stats['mean_reproj_error_px']:.3f} px"
+        )
+        rec.log_cameras(result.world_from_cam, scene.K, sizes_wh, result.registered)
+        if result.points is not None and len(result.points):
+            rec.log_points(result.points, result.point_colors)
+        rec.log_scalar("reproj_error_px", result.stats["mean_reproj_error_px"])
+        return result
+
+    def _result_from_reconstruction(self, recon, index_of: dict[str, int], K_scene: np.ndarray) -> MethodResult:
+        n = len(K_scene)
+        world_from_cam = np.full((n, 4, 4), np.nan)
+        registered = np.zeros(n, bool)
+        # K as COLMAP holds it after mapping, back in the harness pixel convention (should equal the input:
+        # intrinsics are fixed); unregistered images keep the scene's.
+        K = np.array(K_scene, dtype=np.float64, copy=True)
+        for image in recon.images.values():
+            if not image.has_pose or image.name not in index_of:
+                continue
+            i = index_of[image.name]
+            world_from_cam[i] = world_from_cam_from_rigid3d(image.cam_from_world())
+            registered[i] = True
+            K[i] = np.asarray(recon.cameras[image.camera_id].calibration_matrix(), dtype=np.float64)
+            K[i, :2, 2] -= COLMAP_PIXEL_OFFSET
+        pts = list(recon.points3D.values())
+        points = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
+        colors = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
+        stats = {
+            "mean_reproj_error_px": float(recon.compute_mean_reprojection_error()),
+            "n_points": int(len(pts)),
+            "mean_track_length": float(recon.compute_mean_track_length()) if pts else 0.0,
+            "n_cameras": int(recon.num_cameras()),
+        }
+        return MethodResult(world_from_cam, registered, K=K, points=points, point_colors=colors, stats=stats)
+
+    def _log_keypoints(self, pycolmap, db_path: Path, index_of: dict[str, int], rec) -> None:
+        k = int(self.config["n_keypoint_images"])
+        if k <= 0 or isinstance(rec, _NullRecorder):
+            return
+        with pycolmap.Database.open(db_path) as db:
+            images = sorted(db.read_all_images(), key=lambda im: im.name)[:k]
+            for im in images:
+                uv = np.asarray(db.read_keypoints(im.image_id))[:, :2] - COLMAP_PIXEL_OFFSET
+                rec.log_keypoints(index_of[im.name], uv)
+
+
+class _NullRecorder:
+    """Stand-in when run() is given no recorder: every call is a no-op."""
+
+    path = None
+
+    def __getattr__(self, _name):
+        return lambda *a, **k: None
+
+
+class ColmapIncremental(_ColmapBase):
+    name = "colmap"
+    description = "COLMAP incremental SfM via pycolmap (SIFT, exhaustive matching, known intrinsics)"
+    presets = {
+        "default": {**_COMMON_DEFAULT, "min_model_size": 3, "init_min_num_inliers": 100},
+        "fast": {**_COMMON_DEFAULT, "max_num_features": 4096, "min_model_size": 3, "init_min_num_inliers": 100},
+    }
+
+    def _map(self, pycolmap, db_path, image_dir, out_dir, threads):
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = threads
+        opts.random_seed = self.seed
+        opts.min_model_size = int(self.config["min_model_size"])
+        # Known intrinsics: never refine them.
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        opts.mapper.abs_pose_refine_focal_length = False
+        opts.mapper.abs_pose_refine_extra_params = False
+        opts.mapper.num_threads = threads
+        opts.mapper.random_seed = self.seed
+        opts.mapper.init_min_num_inliers = int(self.config["init_min_num_inliers"])
+        opts.triangulation.random_seed = self.seed
+        return pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
+
+
+class ColmapGlobal(_ColmapBase):
+    name = "glomap"
+    description = "GLOMAP global SfM via pycolmap.global_mapping (SIFT, exhaustive matching, known intrinsics)"
+    presets = {
+        "default": {**_COMMON_DEFAULT, "min_model_size": 3},
+        "fast": {**_COMMON_DEFAULT, "max_num_features": 4096, "min_model_size": 3},
+    }
+
+    def _map(self, pycolmap, db_path, image_dir, out_dir, threads):
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.num_threads = threads
+        opts.random_seed = self.seed
+        opts.min_model_size = int(self.config["min_model_size"])
+        m = opts.mapper
+        m.num_threads = threads
+        m.random_seed = self.seed
+        m.rotation_averaging.random_seed = self.seed
+        m.global_positioning.random_seed = self.seed
+        m.global_positioning.use_gpu = False
+        m.retriangulation.random_seed = self.seed
+        # Known intrinsics: never refine them.
+        m.bundle_adjustment.refine_focal_length = False
+        m.bundle_adjustment.refine_principal_point = False
+        m.bundle_adjustment.refine_extra_params = False
+        m.bundle_adjustment.ceres.use_gpu = False
+        m.bundle_adjustment.ceres.solver_options.num_threads = threads
+        return pycolmap.global_mapping(db_path, image_dir, out_dir, options=opts)

@@ -1,0 +1,252 @@
+"""Tests of the pycolmap baselines (methods/colmap.py): conversions, and full runs on synthetic and real scenes."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from datasets.llff import load as load_llff
+from datasets.strecha import load as load_strecha
+from harness.geometry import (
+    intrinsics_matrix,
+    invert_pose,
+    look_at,
+    make_pose,
+    so3_exp,
+    world_from_cam_from_cam_from_world,
+)
+from harness.metrics import evaluate_poses, relative_rotation_errors
+from harness.scene import Provenance, Scene
+from tests.conftest import require_data
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from methods.colmap import (  # noqa: E402
+    ColmapGlobal,
+    ColmapIncremental,
+    _group_by_intrinsics,
+    colmap_params_from_K,
+    world_from_cam_from_rigid3d,
+)
+
+METHODS = [ColmapIncremental, ColmapGlobal]
+
+
+def _has(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+# --------------------------------------------------------------------------------------------------
+# Pure conversions
+
+
+def test_colmap_params_shift_principal_point_by_half_pixel():
+    K = intrinsics_matrix(500.0, 510.0, 159.5, 119.5)
+    np.testing.assert_allclose(colmap_params_from_K(K), [500.0, 510.0, 160.0, 120.0])
+
+
+def test_rigid3d_conversion_inverts_cam_from_world():
+    rng = np.random.default_rng(0)
+    R = so3_exp(rng.normal(size=3))
+    t = rng.normal(size=3)
+    rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    expected = world_from_cam_from_cam_from_world(R, t)
+    np.testing.assert_allclose(world_from_cam_from_rigid3d(rigid), expected, atol=1e-12)
+    np.testing.assert_allclose(invert_pose(expected), make_pose(R, t), atol=1e-12)
+
+
+def test_group_by_intrinsics_one_group_per_distinct_K_and_size():
+    K1 = intrinsics_matrix(500, 500, 160, 120)
+    K2 = intrinsics_matrix(600, 600, 160, 120)
+    K = np.stack([K1, K2, K1, K1])
+    sizes = [(320, 240), (320, 240), (320, 240), (640, 480)]
+    assert _group_by_intrinsics(K, sizes) == [[0, 2], [1], [3]]
+
+
+@pytest.mark.parametrize("cls", METHODS)
+def test_presets_share_the_default_keys(cls):
+    assert "default" in cls.presets and "fast" in cls.presets
+    for preset in cls.presets.values():
+        assert set(preset) == set(cls.presets["default"])
+        assert all(type(preset[k]) is type(cls.presets["default"][k]) for k in preset)
+
+
+# --------------------------------------------------------------------------------------------------
+# Synthetic scene (datasets.synthetic when it exists, else a small ray-cast of textured boxes)
+
+
+def _noise_texture(rng: np.random.Generator, size: int) -> np.ndarray:
+    """(size, size, 3) float texture: upsampled random noise at two scales (blobs for SIFT, no repetition).
+
+    The finest cells are 8 texels wide, a few pixels in the views, so nearest sampling does not alias.
+    """
+    import cv2
+
+    tex = np.zeros((size, size, 3), np.float32)
+    for cell, weight in [(32, 0.5), (8, 0.5)]:
+        small = rng.random((size // cell, size // cell, 3)).astype(np.float32)
+        tex += weight * cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
+    return np.clip(tex, 0.0, 1.0)
+
+
+def _raycast_scene(n_views: int = 8, width: int = 320, height: int = 240, seed: int = 0) -> Scene:
+    """Forward-facing views of a textured wall with a textured box in front, by per-pixel ray casting.
+
+    Faces are axis-aligned rectangles (axis, value, (lo0, hi0), (lo1, hi1)) over the other two axes.
+    """
+    rng = np.random.default_rng(seed)
+    faces = [
+        (2, 6.0, (-6.0, 6.0), (-5.0, 5.0)),  # back wall z = 6
+        (1, 1.5, (-6.0, 6.0), (-2.0, 6.0)),  # floor y = 1.5 (y down)
+        (2, 3.0, (-1.0, 0.6), (-0.5, 1.5)),  # box front face
+        (0, -1.0, (-0.5, 1.5), (3.0, 4.2)),  # box left face
+        (0, 0.6, (-0.5, 1.5), (3.0, 4.2)),  # box right face
+        (1, -0.5, (-1.0, 0.6), (3.0, 4.2)),  # box top face
+    ]
+    # 64 texels per metre on every face, one texture per face (no tiling: repeats confuse matching).
+    textures = [_noise_texture(rng, max(128, int(64 * max(r0[1] - r0[0], r1[1] - r1[0])))) for _, _, r0, r1 in faces]
+    f = 0.9 * width
+    K = intrinsics_matrix(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+    angles = np.linspace(0.0, 2.0 * np.pi, n_views, endpoint=False)
+    centres = np.stack([0.6 * np.cos(angles), 0.3 * np.sin(angles), -0.3 * np.sin(2 * angles)], 1)
+    poses = np.stack([look_at(c, np.array([0.0, 0.3, 4.5]), up=np.array([0.0, -1.0, 0.0])) for c in centres])
+    u, v = np.meshgrid(np.arange(width), np.arange(height))
+    rays_cam = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u, float)], -1).reshape(-1, 3)
+    images = []
+    for pose in poses:
+        dirs = rays_cam @ pose[:3, :3].T
+        origin = pose[:3, 3]
+        best = np.full(len(dirs), np.inf)
+        colour = np.full((len(dirs), 3), 0.5, np.float32)
+        for (axis, value, r0, r1), tex in zip(faces, textures):
+            others = [a for a in range(3) if a != axis]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                depth = (value - origin[axis]) / dirs[:, axis]
+            hit = origin + depth[:, None] * dirs
+            a = (hit[:, others[0]] - r0[0]) / (r0[1] - r0[0])
+            b = (hit[:, others[1]] - r1[0]) / (r1[1] - r1[0])
+            ok = (depth > 1e-6) & (depth < best) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
+            s = tex.shape[0]
+            ti = (a[ok] * (s - 1)).astype(int)
+            tj = (b[ok] * (s - 1)).astype(int)
+            colour[ok] = tex[tj, ti]
+            best[ok] = depth[ok]
+        images.append((colour.reshape(height, width, 3) * 255).astype(np.uint8))
+    return Scene(
+        name="raycast-forward",
+        image_names=[f"view_{i:02d}.png" for i in range(n_views)],
+        images=images,
+        K=np.repeat(K[None], n_views, 0),
+        world_from_cam=poses,
+        provenance=Provenance("synthetic", "tests/test_colmap.py", "exact"),
+    )
+
+
+@pytest.fixture(scope="module")
+def synthetic_scene() -> Scene:
+    if _has("datasets.synthetic"):
+        from datasets.synthetic import load
+
+        return load(trajectory="forward", n_views=8, width=320, height=240)
+    return _raycast_scene()
+
+
+def _recorder(tmp_path, method: str):
+    if not _has("harness.recording"):
+        return None
+    from harness.recording import Recorder
+
+    return Recorder(tmp_path / f"{method}.rrd", method=method)
+
+
+@pytest.mark.parametrize("cls", METHODS)
+def test_synthetic_scene_all_registered_and_accurate(cls, synthetic_scene, tmp_path):
+    rec = _recorder(tmp_path, cls.name)
+    result = cls(dict(cls.presets["fast"]), "cpu", 0).run(synthetic_scene, rec)
+    if rec is not None:
+        rec.close()
+        from rerun.chunk import RrdReader
+
+        entities = {c.entity_path for c in RrdReader(tmp_path / f"{cls.name}.rrd").stream()}
+        for entity in [f"/world/{cls.name}/points", f"/world/{cls.name}/cam_0", "/metrics/reproj_error_px", "/images/0/keypoints"]:
+            assert entity in entities, sorted(entities)
+    n = len(synthetic_scene.images)
+    assert result.registered.all(), f"{cls.name}: registered {result.registered.sum()}/{n}"
+    err = evaluate_poses(result.world_from_cam, synthetic_scene.world_from_cam, result.registered)
+    # Measured 0.66-0.79 % on synthetic-forward (8 views, 320x240), 0.24-0.31 % on the ray-cast fallback.
+    assert err["ate_rel"] < 0.015, err
+    # The aligned rotation error (about 0.3 deg here) is dominated by the centre-only Sim(3) fit on a small
+    # baseline; relative rotations need no alignment and measure the estimate itself (measured <= 0.05 deg).
+    assert np.mean(relative_rotation_errors(result.world_from_cam, synthetic_scene.world_from_cam)) < 0.1
+    assert result.points.shape[1] == 3 and len(result.points) == len(result.point_colors) > 100
+    assert result.point_colors.dtype == np.uint8
+    assert 0.0 < result.stats["mean_reproj_error_px"] < 1.0
+    assert result.stats["n_models"] >= 1
+    assert set(result.time_s) == {"features", "matching", "mapping"}
+
+
+@pytest.mark.parametrize("cls", METHODS)
+def test_same_seed_gives_same_poses(cls, synthetic_scene):
+    # All cores: image ids must not depend on thread timing (they did before images were imported first).
+    cfg = dict(cls.presets["fast"])
+    a = cls(cfg, "cpu", 3).run(synthetic_scene, None)
+    b = cls(cfg, "cpu", 3).run(synthetic_scene, None)
+    np.testing.assert_array_equal(a.registered, b.registered)
+    np.testing.assert_allclose(a.world_from_cam, b.world_from_cam, atol=1e-9, equal_nan=True)
+
+
+def test_one_camera_per_distinct_K_and_intrinsics_stay_fixed(synthetic_scene):
+    scene = synthetic_scene.subset(range(len(synthetic_scene.images)))
+    # A 1e-3 px change keeps the images consistent but must give a second COLMAP camera.
+    scene.K = scene.K.copy()
+    scene.K[1::2, 0, 0] += 1e-3
+    result = ColmapIncremental(dict(ColmapIncremental.presets["fast"]), "cpu", 0).run(scene, None)
+    assert result.registered.all()
+    assert result.stats["n_cameras"] == 2
+    np.testing.assert_allclose(result.K, scene.K, atol=1e-9)
+
+
+@pytest.mark.parametrize("cls", METHODS)
+def test_featureless_images_give_empty_result_not_exception(cls):
+    n = 4
+    images = [np.full((120, 160, 3), 128, np.uint8) for _ in range(n)]
+    K = np.repeat(intrinsics_matrix(150, 150, 79.5, 59.5)[None], n, 0)
+    scene = Scene("blank", [f"{i}.png" for i in range(n)], images, K, None, Provenance("test", "", "none"))
+    result = cls(dict(cls.presets["fast"]), "cpu", 0).run(scene, None)
+    assert not result.registered.any()
+    assert np.isnan(result.world_from_cam).all()
+    assert result.stats["n_models"] == 0 and "failure" in result.stats
+
+
+# --------------------------------------------------------------------------------------------------
+# Real data (shared data root)
+
+
+@pytest.mark.real_data
+@pytest.mark.slow
+@pytest.mark.parametrize("cls", METHODS)
+def test_fern_registers_all_with_small_rotation_error(cls):
+    scene = load_llff(require_data("nerf_llff_data/fern"))
+    result = cls(dict(cls.presets["default"]), "cpu", 0).run(scene, None)
+    assert result.registered.sum() == 20
+    err = evaluate_poses(result.world_from_cam, scene.world_from_cam, result.registered)
+    # The reference is itself COLMAP (full resolution), so agreement is limited by that, not by exactness.
+    assert err["rot_err_deg"] < 1.0, err
+    assert err["ate_rel"] < 0.03, err
+
+
+@pytest.mark.real_data
+@pytest.mark.slow
+@pytest.mark.parametrize("cls", METHODS)
+def test_fountain_metric_ate_few_millimetres(cls):
+    scene = load_strecha(require_data("strecha/fountain-P11"))
+    result = cls(dict(cls.presets["default"]), "cpu", 0).run(scene, None)
+    assert result.registered.sum() == 11
+    err = evaluate_poses(result.world_from_cam, scene.world_from_cam, result.registered)
+    assert err["ate_rmse"] < 0.01, err  # metres; the camera centres span about 10 m
+    assert err["rot_err_deg"] < 0.2, err
