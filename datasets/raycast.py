@@ -266,13 +266,14 @@ def pixel_grid(width: int, height: int, samples: int = 1) -> np.ndarray:
 
 
 def bilinear_sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of image (H, W) or (H, W, C) at uv (M, 2); NaN outside [0, W-1] x [0, H-1].
+    """Bilinear samples of image (H, W) or (H, W, C) at uv (M, 2); NaN outside the image area
+    [-0.5, W-0.5] x [-0.5, H-0.5] (the outer half-pixel border samples clamp to the edge pixels).
 
     Neighbours that are inf or NaN propagate (depth maps: a sample next to a miss is not trusted).
     """
     h, w = image.shape[:2]
     x, y = uv[:, 0], uv[:, 1]
-    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
     xc = np.clip(x, 0, w - 1)
     yc = np.clip(y, 0, h - 1)
     x0 = np.minimum(np.floor(xc).astype(np.int64), w - 2) if w > 1 else np.zeros(len(x), np.int64)
