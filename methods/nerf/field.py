@@ -1,0 +1,134 @@
+"""Radiance fields: point (P, 3) in normalised coordinates [-1, 1]^3 -> density sigma (P,) >= 0, colour (P, 3).
+
+Two fields, both with BARF's coarse-to-fine gate (encoding.c2f_weights) on their frequency content:
+- `MLPField`: BARF's design, positional encoding of the point (bands gated) into an MLP.
+- `GridField`: a multi-resolution stack of dense 3D feature grids (trilinear, torch grid_sample) decoded by
+  a small MLP. Level l (coarse to fine) is multiplied by the c2f weight of band l, so early on only the
+  coarse grids shape the image and the pose gradients are smooth; it is much faster than the MLP on a CPU.
+Colour is view-independent (the pose signal on Blender/LLFF scenes comes from diffuse appearance).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from methods.nerf.encoding import c2f_weights, positional_encoding
+
+
+class MLPField(torch.nn.Module):
+    """BARF-style field: PE(x) (n_freqs bands, gated) -> `depth` x `width` ReLU MLP -> (sigma, rgb)."""
+
+    def __init__(self, n_freqs: int = 6, width: int = 128, depth: int = 4):
+        super().__init__()
+        self.n_bands = n_freqs
+        layers, d_in = [], 3 * (1 + 2 * n_freqs)
+        for _ in range(depth):
+            layers += [torch.nn.Linear(d_in, width), torch.nn.ReLU()]
+            d_in = width
+        self.mlp = torch.nn.Sequential(*layers, torch.nn.Linear(width, 4))
+
+    def forward(self, x: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+        w = c2f_weights(alpha, self.n_bands, x.device)
+        out = self.mlp(positional_encoding(x, self.n_bands, w))
+        return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
+
+
+class GridField(torch.nn.Module):
+    """Multi-resolution dense grids: resolutions (L,) with `channels` features each -> MLP (width) -> (sigma, rgb).
+
+    Grids start at small random values (so the decoder sees varied inputs) and the decoder's density bias
+    starts negative (empty space), which keeps early renders close to the background.
+    """
+
+    def __init__(self, resolutions=(16, 32, 64, 128), channels: int = 4, width: int = 64, seed: int = 0):
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        self.resolutions = tuple(int(r) for r in resolutions)
+        self.n_bands = len(self.resolutions)
+        self.channels = channels
+        self.grids = torch.nn.ParameterList(
+            [torch.nn.Parameter(1e-2 * torch.randn(1, channels, r, r, r, generator=gen)) for r in self.resolutions]
+        )
+        self.decoder = torch.nn.Sequential(
+            torch.nn.Linear(channels * self.n_bands, width), torch.nn.ReLU(), torch.nn.Linear(width, 4)
+        )
+
+    def features(self, x: torch.Tensor, alpha: float) -> torch.Tensor:
+        """Gated, concatenated trilinear features (P, L * channels) at points x (P, 3) in [-1, 1]^3."""
+        w = c2f_weights(alpha, self.n_bands, x.device)
+        coords = x.view(1, 1, 1, -1, 3)  # grid_sample's (x, y, z) index (W, H, D) of the volume
+        feats = []
+        for level, grid in enumerate(self.grids):
+            if float(w[level]) == 0.0:
+                # closed band: contributes zeros and no gradient (saves the lookup)
+                feats.append(x.new_zeros(x.shape[0], self.channels))
+                continue
+            f = F.grid_sample(grid, coords, mode="bilinear", padding_mode="border", align_corners=True)
+            feats.append(f.view(self.channels, -1).t() * w[level])
+        return torch.cat(feats, -1)
+
+    def forward(self, x: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.decoder(self.features(x, alpha))
+        return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
+
+
+class TriplaneField(torch.nn.Module):
+    """Multi-resolution tri-planes: per level l three feature planes (xy, xz, yz) of resolutions[l]^2 x channels,
+    bilinearly sampled and concatenated (P, 3 * channels * L), gated per level by c2f, decoded by a small MLP.
+
+    Memory and optimiser cost grow with r^2 instead of r^3, which is what makes fine levels affordable on a CPU.
+    """
+
+    def __init__(self, resolutions=(32, 64, 128, 256), channels: int = 4, width: int = 64, seed: int = 0,
+                 combine: str = "product"):
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        self.resolutions = tuple(int(r) for r in resolutions)
+        self.n_bands = len(self.resolutions)
+        self.channels = channels
+        self.combine = combine
+        # product (K-Planes): a level's feature is the Hadamard product of its three planes, which can carve
+        # 3D structure that a sum or concatenation of planes cannot; planes start near 1 so products are O(1).
+        if combine == "product":
+            init = [1.0 + 0.1 * torch.randn(3, channels, r, r, generator=gen) for r in self.resolutions]
+        else:
+            init = [0.1 * torch.randn(3, channels, r, r, generator=gen) for r in self.resolutions]
+        self.planes = torch.nn.ParameterList([torch.nn.Parameter(p) for p in init])
+        d_level = channels if combine == "product" else 3 * channels
+        self.d_level = d_level
+        self.decoder = torch.nn.Sequential(
+            torch.nn.Linear(d_level * self.n_bands, width), torch.nn.ReLU(), torch.nn.Linear(width, 4)
+        )
+
+    def features(self, x: torch.Tensor, alpha: float) -> torch.Tensor:
+        """Gated features (P, L * 3 * channels) at points x (P, 3) in [-1, 1]^3."""
+        w = c2f_weights(alpha, self.n_bands, x.device)
+        coords = torch.stack([x[:, [0, 1]], x[:, [0, 2]], x[:, [1, 2]]])[:, None]  # (3, 1, P, 2)
+        feats = []
+        for level, planes in enumerate(self.planes):
+            if float(w[level]) == 0.0:
+                feats.append(x.new_zeros(x.shape[0], self.d_level))
+                continue
+            f = F.grid_sample(planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
+            f = f.view(3, self.channels, -1)
+            f = f.prod(0) if self.combine == "product" else f.reshape(3 * self.channels, -1)
+            feats.append(f.t() * w[level])
+        return torch.cat(feats, -1)
+
+    def forward(self, x: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.decoder(self.features(x, alpha))
+        return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
+
+
+def make_field(kind: str, config: dict, seed: int) -> torch.nn.Module:
+    if kind == "triplane":
+        return TriplaneField(tuple(config["grid_resolutions"]), int(config["grid_channels"]), int(config["width"]), seed,
+                             str(config.get("triplane_combine", "product")))
+    if kind == "grid":
+        return GridField(tuple(config["grid_resolutions"]), int(config["grid_channels"]), int(config["width"]), seed)
+    if kind == "mlp":
+        return MLPField(int(config["n_freqs"]), int(config["width"]), int(config["depth"]))
+    from harness.errors import HarnessError
+
+    raise HarnessError(f"nerf field '{kind}': expected triplane, grid or mlp")

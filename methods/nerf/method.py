@@ -1,0 +1,380 @@
+"""Harness methods: `barf` (BARF, coarse-to-fine pose refinement), `nerfmm` (NeRF--: poses and focal, no
+coarse-to-fine) and `nerf` (poses frozen). One base class; the three differ in three switches.
+
+Initial poses (`init`):
+  reference        the scene's reference poses (nerf's default: known poses)
+  identity         every camera at the world origin looking along +z (BARF's LLFF protocol; use space=ndc)
+  noise            reference @ se3_exp(n), n ~ N(0, init_noise^2 I_6) (BARF's Blender protocol, see poses.py)
+  <method>         run that registered method (its default preset) first and refine its poses
+  <path>.json      refine the poses of an earlier run: reads the .npz beside the JSON (world_from_cam,
+                   registered, K). Images that run did not register are left out and stay unregistered.
+The first usable camera is held fixed (the gauge). Results are in the method's own frame (the initial
+poses' frame, object-centred and rescaled internally, then mapped back).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from harness.errors import HarnessError
+from harness.geometry import apply_sim3_to_poses, invert_pose, scale_intrinsics
+from harness.method import MethodResult, StageTimer
+
+_BASE = {
+    "init": "identity",
+    "init_noise": 0.15,
+    "space": "box",            # box (object-centric) | ndc (forward-facing)
+    "bound": 1.5,              # box half-size in units where cameras are ~4 from the object centre
+    "near": 0.0,               # ndc: 0 = from scene.bounds (0.9 x min near), else this value
+    "far": 0.0,                # ndc: 0 = from scene.bounds (1.1 x max far), else this value
+    "max_size": 100,           # training images are area-downsampled so that max(H, W) <= max_size
+    "field": "triplane",       # triplane | grid | mlp
+    "grid_resolutions": [32, 64, 128, 256],
+    "grid_channels": 4,
+    "width": 64,
+    "depth": 4,                # mlp field only
+    "n_freqs": 6,              # mlp field only
+    "steps": 3000,
+    "n_rays": 1024,
+    "n_samples": 32,
+    "lr_field": 0.02,
+    "lr_field_end": 0.002,
+    "lr_pose": 3e-3,
+    "lr_pose_end": 1e-4,
+    "c2f_start": 0.0,
+    "c2f_end": 0.5,
+    "white_background": True,
+    "holdout_every": 0,        # > 0: every k-th image is held out for psnr_test (not registered)
+    "n_test_views": 8,         # at most this many held-out views are rendered for psnr_test
+    "test_pose_steps": 100,    # BARF's test-time pose refinement of held-out views (field frozen)
+    "log_every": 100,
+    "render_every": 500,
+    "num_threads": 0,          # > 0: torch.set_num_threads for this run (1 is fastest on a busy 2-core CPU)
+    "progress": True,
+}
+
+
+def _preset(**kw) -> dict:
+    return {**_BASE, **kw}
+
+
+class _NullRecorder:
+    """Stands in for a Recorder when a nested method runs (init=<method>): every call is a no-op."""
+
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+def object_frame(world_from_cam: np.ndarray, distance: float = 4.0) -> tuple[np.ndarray, float]:
+    """Centre c (3,) and scale s so that x -> s (x - c) puts the point nearest all optical axes at the origin
+    and the cameras at mean distance `distance` from it. Degenerate (e.g. identity) poses give (0, 1).
+    """
+    centres = world_from_cam[:, :3, 3]
+    axes = world_from_cam[:, :3, 2]
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c, a in zip(centres, axes):
+        P = np.eye(3) - np.outer(a, a)
+        A += P
+        b += P @ c
+    if np.linalg.cond(A) > 1e6:
+        return np.zeros(3), 1.0
+    target = np.linalg.solve(A, b)
+    mean_dist = float(np.mean(np.linalg.norm(centres - target, axis=-1)))
+    if mean_dist < 1e-9:
+        return np.zeros(3), 1.0
+    return target, distance / mean_dist
+
+
+class NerfBase:
+    """Shared implementation; subclasses set `refine_poses`, `learn_focal`, `coarse_to_fine`."""
+
+    name = "nerf-base"
+    description = ""
+    refine_poses = True
+    learn_focal = False
+    coarse_to_fine = True
+    presets: dict[str, dict] = {}
+
+    def __init__(self, config: dict, device: str, seed: int):
+        self.config = dict(config)
+        self.device = device
+        self.seed = int(seed)
+
+    # ---------------------------------------------------------------------------------------------
+    def _initial_poses(self, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(world_from_cam_init (N, 4, 4), usable (N,) bool, K or None) for the `init` option."""
+        init = str(self.config["init"])
+        n = scene.n_images
+        if init in ("reference", "noise"):
+            if scene.world_from_cam is None:
+                raise HarnessError(f"init={init}: scene {scene.name} has no reference poses")
+            poses = scene.world_from_cam.copy()
+            if init == "noise":
+                from methods.nerf.poses import perturb_poses
+
+                poses = perturb_poses(poses, float(self.config["init_noise"]), np.random.default_rng(self.seed))
+            return poses, np.ones(n, bool), None
+        if init == "identity":
+            return np.repeat(np.eye(4)[None], n, 0), np.ones(n, bool), None
+        if init.endswith(".json"):
+            path = Path(init)
+            npz = path.with_suffix(".npz")
+            if not npz.is_file():
+                raise HarnessError(f"init={init}: poses file {npz} not found (the runner writes it beside the JSON)")
+            data = np.load(npz)
+            try:
+                poses, reg = np.asarray(data["world_from_cam"], np.float64), np.asarray(data["registered"], bool)
+                K = np.asarray(data["K"], np.float64) if "K" in data else None
+            except KeyError as exc:
+                raise HarnessError(f"{npz}: missing key {exc}") from None
+            if poses.shape != (n, 4, 4) or reg.shape != (n,):
+                raise HarnessError(f"{npz}: poses for {len(reg)} images, scene {scene.name} has {n}")
+            if path.is_file():
+                meta = json.loads(path.read_text())
+                if meta.get("n_images", n) != n:
+                    raise HarnessError(f"{path}: run had {meta.get('n_images')} images, scene has {n}")
+            return poses, reg, K
+        from harness import registry
+
+        if init not in registry.METHODS:
+            raise HarnessError(
+                f"init={init}: expected reference, identity, noise, a registered method or a results .json"
+            )
+        cls = registry.method_class(init)
+        other = cls(dict(cls.presets["default"]), self.device, self.seed)
+        res = other.run(scene, _NullRecorder())
+        return res.world_from_cam, res.registered.copy(), res.K
+
+    # ---------------------------------------------------------------------------------------------
+    def run(self, scene, recorder) -> MethodResult:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        from methods.nerf.trainer import NerfTrainer, Space, psnr_from_mse
+
+        cfg = self.config
+        timer = StageTimer()
+        threads_before = torch.get_num_threads()
+        if int(cfg["num_threads"]) > 0:
+            torch.set_num_threads(int(cfg["num_threads"]))
+        torch.manual_seed(self.seed)
+        try:
+            with timer("init"):
+                init_poses, usable, K_init = self._initial_poses(scene)
+            n = scene.n_images
+            K_scene = scene.K if K_init is None else K_init
+            # held-out views (never trained on, never registered): splits test/val when the scene has them
+            holdout = np.zeros(n, bool)
+            if scene.splits:
+                for key in ("test", "val"):
+                    for i in scene.splits.get(key, []):
+                        holdout[int(i)] = True
+                if holdout.all():
+                    holdout[:] = False
+            k = int(cfg["holdout_every"])
+            if k > 0:
+                holdout[::k] = True
+            train = usable & ~holdout
+            if train.sum() < 2:
+                raise HarnessError(f"scene {scene.name}: fewer than 2 usable training images")
+            with timer("prepare"):
+                images, K = self._prepare_images(scene, K_scene)
+                c, s = (np.zeros(3), 1.0)
+                if cfg["space"] == "box":
+                    c, s = object_frame(init_poses[train])
+                norm_from_world = np.diag([s, s, s, 1.0])
+                norm_from_world[:3, 3] = -s * c
+                init_norm = norm_from_world @ np.where(np.isfinite(init_poses), init_poses, 0.0)
+                init_norm[:, :3, :3] = np.where(np.isfinite(init_poses[:, :3, :3]), init_poses[:, :3, :3], np.eye(3))
+                fixed = np.zeros(n, bool)
+                fixed[np.flatnonzero(train)[0]] = True
+                space = self._space(scene, init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], s)
+                trainer = NerfTrainer(cfg, images, K, init_norm, train, fixed, space, self.device, self.seed,
+                                      self.refine_poses, self.learn_focal, self.coarse_to_fine)
+            view = int(np.flatnonzero(train)[len(np.flatnonzero(train)) // 2])
+            ref_norm = None
+            if scene.world_from_cam is not None:
+                ref_norm = scene.world_from_cam
+            curve = self._train(trainer, scene, recorder, train, view, norm_from_world, timer)
+            world_from_norm = np.linalg.inv(norm_from_world)
+            poses_norm = trainer.current_poses()
+            est = self._to_world(poses_norm, world_from_norm, s)
+            stats: dict = {"steps": trainer.it, "iters_per_s": curve["iters_per_s"],
+                           "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
+            K_out = None
+            if self.learn_focal:
+                K_small = trainer.current_K()
+                f_scale = float(K_small[0, 0, 0] / K[0, 0, 0])
+                K_out = K_scene.copy()
+                K_out[:, 0, 0] *= f_scale
+                K_out[:, 1, 1] *= f_scale
+                stats["focal_scale"] = f_scale
+            with timer("test"):
+                if holdout.any() and ref_norm is not None:
+                    stats.update(self._psnr_test(trainer, scene, est, train, holdout, norm_from_world, s))
+            if "rot_err_deg_curve_last" in curve:
+                stats["barf_rot_deg_train_curve_last"] = curve["rot_err_deg_curve_last"]
+            registered = train.copy()
+            return MethodResult(est, registered, K=K_out, stats=stats, time_s=timer.times)
+        finally:
+            torch.set_num_threads(threads_before)
+
+    # ---------------------------------------------------------------------------------------------
+    def _prepare_images(self, scene, K_scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Images (N, h, w, 3) float32 downsampled to max_size and their intrinsics (N, 3, 3)."""
+        h, w = scene.images[0].shape[:2]
+        for im in scene.images:
+            if im.shape[:2] != (h, w):
+                raise HarnessError(f"scene {scene.name}: nerf methods need equal image sizes")
+        f = min(1.0, int(self.config["max_size"]) / max(h, w))
+        nh, nw = max(1, round(h * f)), max(1, round(w * f))
+        if (nh, nw) != (h, w):
+            imgs = [cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in scene.images]
+            K = scale_intrinsics(K_scene, nw / w, nh / h)
+        else:
+            imgs, K = list(scene.images), K_scene.copy()
+        return np.stack(imgs).astype(np.float32) / 255.0, K
+
+    def _space(self, scene, ref_world_from_cam: np.ndarray, K: np.ndarray, hw, scale: float):
+        from methods.nerf.trainer import Space
+
+        cfg = self.config
+        if cfg["space"] == "box":
+            return Space("box", bound=float(cfg["bound"]))
+        if cfg["space"] != "ndc":
+            raise HarnessError(f"space={cfg['space']}: expected box or ndc")
+        near, far = float(cfg["near"]), float(cfg["far"])
+        if near <= 0 or far <= 0:
+            if scene.bounds is None:
+                raise HarnessError(f"space=ndc: scene {scene.name} has no near/far bounds; pass --set near=... far=...")
+            b = np.asarray(scene.bounds, dtype=np.float64)
+            near = near if near > 0 else 0.9 * float(b[:, 0].min())
+            far = far if far > 0 else 1.1 * float(b[:, 1].max())
+        ref = torch.as_tensor(invert_pose(ref_world_from_cam), dtype=torch.float32)
+        return Space("ndc", near=near, far=far, ref_from_world=ref, focal=float(K[0, 0]), width=int(hw[1]),
+                     height=int(hw[0]))
+
+    @staticmethod
+    def _to_world(poses_norm: np.ndarray, world_from_norm: np.ndarray, s: float) -> np.ndarray:
+        """Normalised-frame poses back to the initial poses' frame (rigid: rotations kept, centres unscaled)."""
+        return apply_sim3_to_poses(poses_norm, np.eye(3), world_from_norm[:3, 3], 1.0 / s)
+
+    # ---------------------------------------------------------------------------------------------
+    def _train(self, trainer, scene, recorder, train, view, norm_from_world, timer) -> dict:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        from harness.metrics import barf_errors
+        from methods.nerf.trainer import psnr_from_mse
+
+        cfg = self.config
+        steps = int(cfg["steps"])
+        log_every, render_every = max(1, int(cfg["log_every"])), max(1, int(cfg["render_every"]))
+        sizes = [scene.image_size(i) for i in range(scene.n_images)]
+        world_from_norm = np.linalg.inv(norm_from_world)
+        s = norm_from_world[0, 0]
+        out: dict = {}
+        acc, acc_n = 0.0, 0
+        K_log = scene.K
+
+        def log(step: int) -> None:
+            recorder.set_step(step)
+            est = self._to_world(trainer.current_poses(), world_from_norm, s)
+            if scene.world_from_cam is not None:
+                rot, trans = barf_errors(est, scene.world_from_cam, train)
+                recorder.log_scalar("barf_rot_deg", float(rot.mean()))
+                recorder.log_scalar("barf_trans_x100", float(100 * trans.mean()))
+                out["rot_err_deg_curve_last"] = float(rot.mean())
+                out.setdefault("curve", []).append((step, float(rot.mean())))
+            recorder.log_cameras(est, K_log, sizes, train)
+
+        progress = Progress(TextColumn("[bold]" + self.name), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
+                            disable=not bool(cfg["progress"]), transient=True)
+        t_start = time.perf_counter()
+        with timer("train"), progress:
+            task = progress.add_task("train", total=steps, info="")
+            log(0)
+            for it in range(1, steps + 1):
+                mse = trainer.step()
+                acc += mse
+                acc_n += 1
+                if it % log_every == 0 or it == steps:
+                    psnr = psnr_from_mse(acc / acc_n)
+                    recorder.set_step(it)
+                    recorder.log_scalar("loss", acc / acc_n)
+                    recorder.log_scalar("psnr_train", psnr)
+                    recorder.log_scalar("c2f_alpha", trainer.alpha())
+                    recorder.log_scalar("lr_pose", trainer.opt_pose.param_groups[0]["lr"] if trainer.opt_pose else 0.0)
+                    info = f"psnr {psnr:.2f}"
+                    if trainer.opt_pose is not None or it == steps:
+                        log(it)
+                        if "rot_err_deg_curve_last" in out:
+                            info += f" rot {out['rot_err_deg_curve_last']:.2f} deg"
+                    progress.update(task, completed=it, info=info)
+                    out["psnr_train"] = psnr
+                    acc, acc_n = 0.0, 0
+                if it % render_every == 0 or it == steps:
+                    rgb, depth = trainer.render_image(view)
+                    recorder.set_step(it)
+                    recorder.log_image(f"render/{view}/rgb", (rgb * 255).astype(np.uint8))
+                    recorder.log_depth(f"render/{view}/depth", depth / max(s, 1e-12))
+        out["iters_per_s"] = steps / max(time.perf_counter() - t_start, 1e-9)
+        return out
+
+    def _psnr_test(self, trainer, scene, est, train, holdout, norm_from_world, s) -> dict:
+        """PSNR on held-out views: reference poses mapped into our frame by BARF's Procrustes alignment of the
+        training cameras, then `test_pose_steps` of photometric pose refinement with the field frozen."""
+        from harness.metrics import barf_alignment
+        from methods.nerf.trainer import psnr_from_mse
+
+        idx = np.flatnonzero(holdout)
+        m = int(self.config["n_test_views"])
+        if m > 0 and len(idx) > m:
+            idx = idx[np.round(np.linspace(0, len(idx) - 1, m)).astype(int)]
+        R, t, sc = barf_alignment(est, scene.world_from_cam, train)
+        # inverse Sim(3): reference frame -> our frame, then into the normalised frame
+        Rt = R.T
+        ours = apply_sim3_to_poses(scene.world_from_cam[idx], Rt, -Rt @ t / sc, 1.0 / sc)
+        start = apply_sim3_to_poses(ours, np.eye(3), norm_from_world[:3, 3], s)
+        refined = trainer.refine_test_poses(idx, start, int(self.config["test_pose_steps"]))
+        psnrs = []
+        for j, i in enumerate(idx):
+            rgb, _ = trainer.render_image(int(i), torch.as_tensor(refined[j]))
+            target = trainer.images[int(i)].view(trainer.h, trainer.w, 3).cpu().numpy()
+            psnrs.append(psnr_from_mse(float(np.mean((rgb - target) ** 2))))
+        return {"psnr_test": float(np.mean(psnrs)), "n_test_views": len(idx)}
+
+
+class Barf(NerfBase):
+    name = "barf"
+    description = "BARF: NeRF with joint se(3) pose refinement and coarse-to-fine encoding (torch)"
+    presets = {
+        "default": _preset(),
+        "tiny": _preset(steps=3000),
+        "medium": _preset(steps=20000, max_size=200, n_samples=64, n_rays=2048),
+        "paper": _preset(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400,
+                         n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
+                         c2f_start=0.1, c2f_end=0.5),
+    }
+
+
+class NerfMM(NerfBase):
+    name = "nerfmm"
+    description = "NeRF--: NeRF with joint pose and focal-length refinement, no coarse-to-fine (torch)"
+    coarse_to_fine = False
+    learn_focal = True
+    presets = {k: dict(v) for k, v in Barf.presets.items()}
+
+
+class Nerf(NerfBase):
+    name = "nerf"
+    description = "NeRF with the initial poses frozen (known poses by default) (torch)"
+    refine_poses = False
+    coarse_to_fine = False
+    presets = {k: {**v, "init": "reference"} for k, v in Barf.presets.items()}

@@ -1,0 +1,87 @@
+"""Learned se(3) pose corrections in torch, and the initial-pose protocols (noise, identity).
+
+Convention: poses are `world_from_cam` (..., 4, 4), OpenCV camera axes. A correction xi = [rho, omega]
+(6,) (same order as harness.geometry.se3_exp) acts in the camera frame (right-multiplied):
+
+    world_from_cam = world_from_cam_init @ se3_exp(xi)
+
+so omega rotates the camera about its own centre and rho moves it along its own axes. This is BARF's
+choice expressed in our convention: BARF composes `cam_from_world = exp(dxi) @ cam_from_world_init`,
+i.e. world_from_cam = world_from_cam_init @ exp(-dxi), the same family with the sign folded into xi.
+
+Noise protocol (BARF Blender, noise 0.15): `world_from_cam_noisy = world_from_cam @ se3_exp(n)` with
+n ~ N(0, sigma^2 I_6), i.e. the perturbation is applied in the camera frame (BARF applies its noise to the
+world-to-camera matrix on the left, which is the camera frame too; the Gaussian is symmetric so the sign
+does not matter).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from harness.geometry import se3_exp as se3_exp_np
+
+
+def hat_torch(v: torch.Tensor) -> torch.Tensor:
+    """Skew matrices (..., 3, 3) of vectors (..., 3)."""
+    zero = torch.zeros_like(v[..., 0])
+    return torch.stack([
+        torch.stack([zero, -v[..., 2], v[..., 1]], -1),
+        torch.stack([v[..., 2], zero, -v[..., 0]], -1),
+        torch.stack([-v[..., 1], v[..., 0], zero], -1),
+    ], -2)
+
+
+def _taylor_coeffs(theta: torch.Tensor):
+    """sin(t)/t, (1-cos t)/t^2, (t - sin t)/t^3 with series near 0 (keeps gradients finite at xi = 0)."""
+    small = theta < 1e-3
+    th = torch.where(small, torch.ones_like(theta), theta)
+    t2 = theta * theta
+    a = torch.where(small, 1 - t2 / 6 + t2 * t2 / 120, torch.sin(th) / th)
+    b = torch.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - torch.cos(th)) / (th * th))
+    c = torch.where(small, 1.0 / 6 - t2 / 120 + t2 * t2 / 5040, (th - torch.sin(th)) / (th * th * th))
+    return a, b, c
+
+
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """Twists (..., 6) [rho, omega] -> rigid transforms (..., 4, 4); equals harness.geometry.se3_exp."""
+    rho, omega = xi[..., :3], xi[..., 3:]
+    theta = omega.norm(dim=-1, keepdim=True)[..., None]  # (..., 1, 1)
+    W = hat_torch(omega)
+    W2 = W @ W
+    a, b, c = _taylor_coeffs(theta)
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(W.shape)
+    R = eye + a * W + b * W2
+    V = eye + b * W + c * W2
+    t = (V @ rho[..., None])[..., 0]
+    bottom = torch.zeros(xi.shape[:-1] + (1, 4), dtype=xi.dtype, device=xi.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([torch.cat([R, t[..., None]], -1), bottom], -2)
+
+
+class PoseCorrections(torch.nn.Module):
+    """One learned se(3) correction per image, composed on the right of its initial world_from_cam.
+
+    world_from_cam_init: (N, 4, 4); fixed: (N,) bool, images whose correction stays zero (the gauge).
+    forward(indices (R,)) -> world_from_cam (R, 4, 4) float32, differentiable in the corrections.
+    """
+
+    def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray):
+        super().__init__()
+        self.register_buffer("init", torch.as_tensor(np.asarray(world_from_cam_init), dtype=torch.float32))
+        self.register_buffer("free", torch.as_tensor(~np.asarray(fixed, bool), dtype=torch.float32)[:, None])
+        self.xi = torch.nn.Parameter(torch.zeros(len(self.init), 6))
+
+    def all(self) -> torch.Tensor:
+        """Current world_from_cam (N, 4, 4)."""
+        return self.init @ se3_exp(self.xi * self.free)
+
+    def forward(self, indices: torch.Tensor) -> torch.Tensor:
+        return self.init[indices] @ se3_exp(self.xi[indices] * self.free[indices])
+
+
+def perturb_poses(world_from_cam: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """BARF's Blender protocol: world_from_cam @ se3_exp(n), n ~ N(0, sigma^2 I_6) per image. (N,4,4) -> (N,4,4)."""
+    noise = rng.standard_normal((len(world_from_cam), 6)) * sigma
+    return np.asarray(world_from_cam, np.float64) @ se3_exp_np(noise)

@@ -1,0 +1,205 @@
+"""The NeRF training loop with optional joint pose (and focal) refinement. No file I/O; logs go to a recorder.
+
+Convention: poses world_from_cam (N, 4, 4) OpenCV; K (N, 3, 3) pixels of the training images. Two field
+spaces:
+- "box": object-centric; the field covers the cube [-bound, bound]^3 of the (normalised) world frame and rays
+  are sampled between their entry and exit of that cube (no samples wasted in empty space).
+- "ndc": forward-facing; points are mapped to NDC of the initial pose of the first (fixed) camera and rays are
+  sampled uniformly in inverse depth between near and far.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from methods.nerf.encoding import c2f_alpha
+from methods.nerf.field import make_field
+from methods.nerf.poses import PoseCorrections
+from methods.nerf.rays import camera_directions, intersect_box, ndc_from_points, pixel_grid, rays_world, stratified_t
+from methods.nerf.render import composite, sample_deltas
+
+
+def psnr_from_mse(mse: float) -> float:
+    return float(-10.0 * math.log10(max(mse, 1e-10)))
+
+
+@dataclass
+class Space:
+    kind: str  # "box" | "ndc"
+    bound: float = 1.5
+    near: float = 2.0
+    far: float = 6.0
+    ref_from_world: torch.Tensor | None = None  # (4, 4) for ndc
+    focal: float = 1.0
+    width: int = 1
+    height: int = 1
+
+
+class NerfTrainer:
+    """Holds images, field, pose corrections and optimisers; `step()` runs one iteration.
+
+    images: (N, H, W, 3) float32 in [0, 1]; K: (N, 3, 3); world_from_cam_init: (N, 4, 4) float64;
+    train: (N,) bool images whose rays are used; fixed: (N,) bool images whose pose is not refined.
+    """
+
+    def __init__(self, config: dict, images: np.ndarray, K: np.ndarray, world_from_cam_init: np.ndarray,
+                 train: np.ndarray, fixed: np.ndarray, space: Space, device: str, seed: int,
+                 refine_poses: bool, learn_focal: bool, coarse_to_fine: bool):
+        self.cfg = config
+        self.device = torch.device(device)
+        self.space = space
+        self.steps = int(config["steps"])
+        self.refine_poses = refine_poses
+        self.learn_focal = learn_focal
+        self.coarse_to_fine = coarse_to_fine
+        self.gen = torch.Generator(device=self.device).manual_seed(seed)
+        n, h, w, _ = images.shape
+        self.n, self.h, self.w = n, h, w
+        self.images = torch.as_tensor(images, dtype=torch.float32, device=self.device).reshape(n, h * w, 3)
+        self.K = torch.as_tensor(K, dtype=torch.float32, device=self.device)
+        self.train_idx = torch.as_tensor(np.flatnonzero(train), device=self.device)
+        self.uv = pixel_grid(h, w, self.device)
+        self.field = make_field(config["field"], config, seed).to(self.device)
+        self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses)).to(self.device)
+        self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
+        self.background = 1.0 if config["white_background"] else None
+        self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
+        pose_params = [self.poses.xi] + ([self.log_focal] if learn_focal else [])
+        self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
+        self.it = 0
+
+    # ---------------------------------------------------------------------------------------------
+    def alpha(self) -> float:
+        """Coarse-to-fine progress in [0, n_bands] (all bands open without c2f)."""
+        nb = self.field.n_bands
+        if not self.coarse_to_fine:
+            return float(nb)
+        return c2f_alpha(self.it / max(self.steps, 1), nb, float(self.cfg["c2f_start"]), float(self.cfg["c2f_end"]))
+
+    def intrinsics(self, idx: torch.Tensor) -> torch.Tensor:
+        K = self.K[idx]
+        if self.learn_focal:
+            scale = torch.exp(self.log_focal)
+            K = torch.cat([K[:, :2, :2] * scale, K[:, :2, 2:]], -1)
+            K = torch.cat([K, self.K[idx][:, 2:]], 1)
+        return K
+
+    def render_rays(self, uv: torch.Tensor, idx: torch.Tensor, world_from_cam: torch.Tensor,
+                    K: torch.Tensor, perturb: bool, alpha: float) -> dict[str, torch.Tensor]:
+        """Render pixels uv (R, 2) of images idx (R,) at poses (R, 4, 4) with intrinsics (R, 3, 3)."""
+        sp = self.space
+        origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
+        S = int(self.cfg["n_samples"])
+        if sp.kind == "box":
+            t_near, t_far, hit = intersect_box(origins, dirs, sp.bound)
+            t = stratified_t(t_near, t_far, S, perturb, self.gen)
+        else:
+            t_near = torch.full_like(origins[:, 0], sp.near)
+            t_far = torch.full_like(origins[:, 0], sp.far)
+            hit = torch.ones_like(t_near, dtype=torch.bool)
+            t = stratified_t(t_near, t_far, S, perturb, self.gen, inverse_depth=True)
+        points = origins[:, None] + t[..., None] * dirs[:, None]  # (R, S, 3)
+        if sp.kind == "box":
+            x = points / sp.bound
+        else:
+            p_ref = points @ sp.ref_from_world[:3, :3].T + sp.ref_from_world[:3, 3]
+            x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
+        sigma, rgb = self.field(x.reshape(-1, 3), alpha)
+        sigma = sigma.view(t.shape) * hit[:, None]
+        deltas = sample_deltas(t, t_far, dirs.norm(dim=-1))
+        return composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
+
+    def _set_lr(self) -> None:
+        p = self.it / max(self.steps, 1)
+        for opt, lr0, lr1 in [(self.opt_field, "lr_field", "lr_field_end"), (self.opt_pose, "lr_pose", "lr_pose_end")]:
+            if opt is None:
+                continue
+            lr = float(self.cfg[lr0]) * (float(self.cfg[lr1]) / float(self.cfg[lr0])) ** p
+            for g in opt.param_groups:
+                g["lr"] = lr
+
+    def step(self) -> float:
+        """One iteration on `n_rays` random pixels of random training images. Returns the MSE."""
+        self._set_lr()
+        R = int(self.cfg["n_rays"])
+        pick = torch.randint(len(self.train_idx), (R,), generator=self.gen, device=self.device)
+        idx = self.train_idx[pick]
+        pix = torch.randint(self.h * self.w, (R,), generator=self.gen, device=self.device)
+        target = self.images[idx, pix]
+        out = self.render_rays(self.uv[pix], idx, self.poses(idx), self.intrinsics(idx), True, self.alpha())
+        loss = torch.mean((out["rgb"] - target) ** 2)
+        self.opt_field.zero_grad(set_to_none=True)
+        if self.opt_pose is not None:
+            self.opt_pose.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_field.step()
+        if self.opt_pose is not None:
+            self.opt_pose.step()
+        self.it += 1
+        return float(loss.detach())
+
+    @torch.no_grad()
+    def render_image(self, i: int, world_from_cam: torch.Tensor | None = None, chunk: int = 4096):
+        """Render image i (at its current pose, or `world_from_cam` (4, 4)). Returns rgb (H, W, 3), depth (H, W)."""
+        idx_all = torch.full((self.h * self.w,), i, device=self.device, dtype=torch.long)
+        pose = self.poses.all()[i] if world_from_cam is None else world_from_cam.to(self.device, torch.float32)
+        K = self.intrinsics(idx_all[:1])[0]
+        rgbs, depths = [], []
+        for s in range(0, self.h * self.w, chunk):
+            uv = self.uv[s:s + chunk]
+            out = self.render_rays(uv, idx_all[s:s + chunk], pose.expand(len(uv), 4, 4), K.expand(len(uv), 3, 3),
+                                   False, self.alpha())
+            rgbs.append(out["rgb"])
+            depths.append(out["depth"])
+        return (torch.cat(rgbs).view(self.h, self.w, 3).clamp(0, 1).cpu().numpy(),
+                torch.cat(depths).view(self.h, self.w).cpu().numpy())
+
+    @torch.no_grad()
+    def current_poses(self) -> np.ndarray:
+        return self.poses.all().double().cpu().numpy()
+
+    def current_K(self) -> np.ndarray:
+        with torch.no_grad():
+            return self.intrinsics(torch.arange(self.n, device=self.device)).double().cpu().numpy()
+
+    def refine_test_poses(self, indices: np.ndarray, world_from_cam_start: np.ndarray, steps: int) -> np.ndarray:
+        """Photometric pose refinement of held-out views with the field frozen (BARF's test-time protocol).
+
+        world_from_cam_start: (M, 4, 4) starting poses of images `indices`. Returns refined (M, 4, 4).
+        """
+        corr = PoseCorrections(world_from_cam_start, np.zeros(len(indices), bool)).to(self.device)
+        if steps <= 0:
+            return world_from_cam_start
+        opt = torch.optim.Adam([corr.xi], lr=float(self.cfg["lr_pose"]))
+        idx_t = torch.as_tensor(np.asarray(indices), device=self.device)
+        R = int(self.cfg["n_rays"])
+        for p in self.field.parameters():
+            p.requires_grad_(False)
+        try:
+            for _ in range(steps):
+                local = torch.randint(len(indices), (R,), generator=self.gen, device=self.device)
+                pix = torch.randint(self.h * self.w, (R,), generator=self.gen, device=self.device)
+                out = self.render_rays(self.uv[pix], idx_t[local], corr(local), self.intrinsics(idx_t[local]),
+                                       True, self.alpha())
+                loss = torch.mean((out["rgb"] - self.images[idx_t[local], pix]) ** 2)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+        finally:
+            for p in self.field.parameters():
+                p.requires_grad_(True)
+        with torch.no_grad():
+            return corr.all().double().cpu().numpy()
+
+
+def timed_steps(trainer: NerfTrainer, n: int) -> float:
+    """Run n steps, return iterations per second (benchmark helper)."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        trainer.step()
+    return n / max(time.perf_counter() - t0, 1e-9)

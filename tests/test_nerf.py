@@ -1,0 +1,275 @@
+"""NeRF building blocks (known answers), gradients into poses, and reduced runs of barf / nerfmm / nerf."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from harness.geometry import invert_pose, intrinsics_matrix, look_at, project, se3_exp as se3_exp_np
+from harness.metrics import barf_errors
+from harness.scene import Provenance, Scene
+from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
+from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
+from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
+from methods.nerf.rays import camera_directions, intersect_box, ndc_from_points, pixel_grid, rays_world, stratified_t
+from methods.nerf.render import composite, sample_deltas
+from methods.nerf.trainer import NerfTrainer, Space
+
+from tests.conftest import require_data
+
+
+class NullRecorder:
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+def orbit_poses(n: int, radius: float = 4.0) -> np.ndarray:
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.stack([look_at(radius * np.array([np.cos(a), np.sin(a), 0.6]), np.zeros(3)) for a in angles])
+
+
+# --------------------------------------------------------------------------------------------------
+# encoding
+
+
+def test_c2f_weights_known_values():
+    assert torch.allclose(c2f_weights(0.0, 4), torch.zeros(4))
+    assert torch.allclose(c2f_weights(4.0, 4), torch.ones(4))
+    # alpha = 1.5: band 0 fully open, band 1 half (cos(pi/2) = 0 -> 0.5), others closed
+    assert torch.allclose(c2f_weights(1.5, 4), torch.tensor([1.0, 0.5, 0.0, 0.0]), atol=1e-6)
+    # BARF's alpha: linear in progress between start and end, clamped
+    assert c2f_alpha(0.05, 6, 0.1, 0.5) == 0.0
+    assert c2f_alpha(0.3, 6, 0.1, 0.5) == pytest.approx(3.0)
+    assert c2f_alpha(0.9, 6, 0.1, 0.5) == 6.0
+
+
+def test_positional_encoding_known_values():
+    x = torch.tensor([[0.25]])
+    enc = positional_encoding(x, 2)
+    expect = [0.25, math.sin(math.pi / 4), math.cos(math.pi / 4), math.sin(math.pi / 2), math.cos(math.pi / 2)]
+    assert torch.allclose(enc[0], torch.tensor(expect), atol=1e-6)
+    gated = positional_encoding(x, 2, torch.tensor([1.0, 0.0]))
+    assert torch.allclose(gated[0], torch.tensor(expect[:3] + [0.0, 0.0]), atol=1e-6)
+    assert positional_encoding(torch.zeros(7, 3), 6).shape == (7, 3 * 13)
+
+
+# --------------------------------------------------------------------------------------------------
+# rays
+
+
+def test_rays_reproject_with_harness_project():
+    rng = np.random.default_rng(0)
+    world_from_cam = look_at(np.array([1.0, -3.0, 2.0]), np.array([0.1, 0.2, 0.0]))
+    K = intrinsics_matrix(120.0, 110.0, 31.5, 23.5)
+    uv = pixel_grid(48, 64)[rng.choice(48 * 64, 50, replace=False)]
+    d_cam = camera_directions(uv, torch.tensor(K, dtype=torch.float32))
+    o, d = rays_world(d_cam, torch.tensor(world_from_cam, dtype=torch.float32))
+    depth = torch.tensor(rng.uniform(1.0, 6.0, 50), dtype=torch.float32)
+    points = (o + depth[:, None] * d).double().numpy()
+    uv_back, z = project(K, invert_pose(world_from_cam), points)
+    assert np.allclose(uv_back, uv.numpy(), atol=1e-3)  # float32 rays
+    assert np.allclose(z, depth.numpy(), atol=1e-4)  # unit-z directions: t is camera depth
+
+
+def test_box_intersection_and_samples():
+    o = torch.tensor([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    t0, t1, hit = intersect_box(o, d, 1.0)
+    assert hit.tolist() == [True, False]
+    assert t0[0].item() == pytest.approx(4.0) and t1[0].item() == pytest.approx(6.0)
+    t = stratified_t(t0[:1], t1[:1], 4, perturb=False)
+    assert torch.allclose(t, torch.tensor([[4.25, 4.75, 5.25, 5.75]]))
+    t = stratified_t(t0[:1], t1[:1], 16, perturb=True, generator=torch.Generator().manual_seed(0))
+    assert bool((t >= 4).all() and (t <= 6).all() and (t.diff() > 0).all())
+    ti = stratified_t(torch.tensor([1.0]), torch.tensor([100.0]), 3, perturb=False, inverse_depth=True)
+    assert torch.allclose(1 / ti, torch.tensor([[1 - 0.99 / 6, 0.505, 0.01 + 0.99 / 6]]), atol=1e-5)
+
+
+def test_ndc_maps_frustum_to_cube():
+    # a point on the image corner ray at depth near -> (+-1, +-1, -1); at infinity z -> 1
+    f, w, h, near = 50.0, 100, 80, 2.0
+    p = torch.tensor([[w / 2 / f * near, h / 2 / f * near, near], [0.0, 0.0, 1e6]])
+    n = ndc_from_points(p, f, w, h, near)
+    assert torch.allclose(n[0], torch.tensor([1.0, 1.0, -1.0]), atol=1e-5)
+    assert n[1, 2].item() == pytest.approx(1.0, abs=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------
+# rendering
+
+
+def test_composite_known_answers():
+    t = torch.tensor([[1.0, 2.0]])
+    deltas = sample_deltas(t, torch.tensor([3.0]), torch.tensor([1.0]))
+    assert torch.allclose(deltas, torch.tensor([[1.0, 1.0]]))
+    rgb = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    # empty volume -> background
+    out = composite(torch.zeros(1, 2), rgb, deltas, t, background=1.0)
+    assert torch.allclose(out["rgb"], torch.ones(1, 3)) and out["opacity"].item() == pytest.approx(0.0)
+    # alpha = 0.5 at each sample: weights 0.5, 0.25; background gets 0.25
+    sigma = torch.full((1, 2), math.log(2.0))
+    out = composite(sigma, rgb, deltas, t, background=0.0)
+    assert torch.allclose(out["weights"], torch.tensor([[0.5, 0.25]]), atol=1e-6)
+    assert torch.allclose(out["rgb"], torch.tensor([[0.5, 0.25, 0.0]]), atol=1e-6)
+    assert out["depth"].item() == pytest.approx(0.5 * 1 + 0.25 * 2 + 0.25 * 2, abs=1e-6)
+    # opaque first sample hides the second
+    out = composite(torch.tensor([[1e4, 1e4]]), rgb, deltas, t, background=1.0)
+    assert torch.allclose(out["rgb"], torch.tensor([[1.0, 0.0, 0.0]]), atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------
+# poses
+
+
+def test_se3_exp_matches_geometry_and_has_finite_gradient_at_zero():
+    rng = np.random.default_rng(1)
+    xi = rng.normal(size=(5, 6)) * np.array([1, 1, 1, 0.8, 0.8, 0.8])
+    xi[0] = 0.0
+    xi[1, 3:] = 1e-5
+    ours = se3_exp(torch.tensor(xi, dtype=torch.float64)).numpy()
+    assert np.allclose(ours, se3_exp_np(xi), atol=1e-10)
+    z = torch.zeros(1, 6, dtype=torch.float64, requires_grad=True)
+    se3_exp(z)[0, :3, :].sum().backward()
+    assert torch.isfinite(z.grad).all() and z.grad.abs().sum() > 0
+
+
+def test_noise_protocol_is_right_multiplied():
+    poses = orbit_poses(50)
+    noisy = perturb_poses(poses, 0.15, np.random.default_rng(0))
+    local = np.linalg.inv(poses) @ noisy  # the perturbation in each camera's frame
+    assert np.allclose(local[:, 3], [0, 0, 0, 1])
+    rot, _ = barf_errors(noisy, poses)
+    assert 5.0 < rot.mean() < 25.0  # ~0.15 * sqrt(3) rad before alignment
+
+
+def _tiny_trainer(refine=True, learn_focal=False, steps=10):
+    n, h, w = 4, 12, 12
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0, 1, (n, h, w, 3)).astype(np.float32)
+    K = np.repeat(intrinsics_matrix(20.0, 20.0, 5.5, 5.5)[None], n, 0)
+    cfg = {**Barf.presets["default"], "steps": steps, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}
+    fixed = np.array([True, False, False, False])
+    return NerfTrainer(cfg, images, K, orbit_poses(n), np.ones(n, bool), fixed, Space("box", 1.5), "cpu", 0,
+                       refine, learn_focal, True)
+
+
+def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
+    tr = _tiny_trainer(learn_focal=True)
+    tr.it = 5  # past the start of coarse-to-fine so some band is open
+    R = 64
+    idx = torch.arange(R) % 4
+    uv = tr.uv[torch.arange(R)]
+    out = tr.render_rays(uv, idx, tr.poses(idx), tr.intrinsics(idx), False, 1.0)
+    loss = ((out["rgb"] - 0.3) ** 2).mean()
+    loss.backward()
+    g = tr.poses.xi.grad
+    assert g is not None and torch.isfinite(g).all()
+    assert g[0].abs().sum() == 0  # gauge camera
+    assert (g[1:].abs().sum(-1) > 0).all()
+    assert tr.log_focal.grad is not None and tr.log_focal.grad.abs() > 0
+
+
+def test_frozen_poses_do_not_move():
+    tr = _tiny_trainer(refine=False, steps=3)
+    before = tr.current_poses()
+    for _ in range(3):
+        tr.step()
+    assert np.array_equal(before, tr.current_poses())
+
+
+def test_object_frame_of_orbit():
+    c, s = object_frame(orbit_poses(8, radius=2.0))
+    assert np.allclose(c, 0, atol=1e-9) and s == pytest.approx(4.0 / np.linalg.norm([2.0, 0.0, 1.2]))
+    c, s = object_frame(np.repeat(np.eye(4)[None], 5, 0))
+    assert np.allclose(c, 0) and s == 1.0
+
+
+# --------------------------------------------------------------------------------------------------
+# reduced runs on a tiny generated scene
+
+
+def tiny_scene(n: int = 6, size: int = 16) -> Scene:
+    """An orbit of n cameras looking at a smooth coloured ball, rendered analytically (white background)."""
+    poses = orbit_poses(n)
+    f = size * 1.2
+    K = intrinsics_matrix(f, f, (size - 1) / 2, (size - 1) / 2)
+    uv = pixel_grid(size, size).double().numpy()
+    images = []
+    for T in poses:
+        d = (np.column_stack([uv, np.ones(len(uv))]) - [K[0, 2], K[1, 2], 0]) / [f, f, 1]
+        d = d @ T[:3, :3].T
+        o = T[:3, 3]
+        # ray-sphere (radius 0.8 at the origin)
+        b = d @ o
+        a = np.sum(d * d, 1)
+        disc = b * b - a * (o @ o - 0.64)
+        hit = disc > 0
+        t = (-b - np.sqrt(np.maximum(disc, 0))) / a
+        p = o + t[:, None] * d
+        col = np.where(hit[:, None], 0.5 + 0.5 * np.sin(3 * p), 1.0)
+        images.append((col.reshape(size, size, 3) * 255).astype(np.uint8))
+    return Scene(name="tiny-ball", image_names=[f"{i}" for i in range(n)], images=images,
+                 K=np.repeat(K[None], n, 0), world_from_cam=poses,
+                 provenance=Provenance("generated", "", "exact"))
+
+
+REDUCED = {"steps": 40, "n_rays": 128, "n_samples": 12, "grid_resolutions": [8, 16], "log_every": 10,
+           "render_every": 20, "progress": False, "max_size": 16}
+
+
+@pytest.mark.parametrize("cls", [Barf, NerfMM, Nerf])
+def test_reduced_run_each_method(cls):
+    scene = tiny_scene()
+    cfg = {**cls.presets["default"], **REDUCED}
+    if cls is not Nerf:
+        cfg.update(init="noise", init_noise=0.02)
+    result = cls(cfg, "cpu", 0).run(scene, NullRecorder())
+    assert result.registered.all()
+    assert np.all(np.isfinite(result.world_from_cam))
+    assert result.stats["iters_per_s"] > 0 and np.isfinite(result.stats["psnr_train"])
+    if cls is Nerf:  # frozen known poses come back exactly (up to float32)
+        assert np.allclose(result.world_from_cam, scene.world_from_cam, atol=1e-5)
+    else:
+        rot, _ = barf_errors(result.world_from_cam, scene.world_from_cam)
+        assert rot.mean() < 10.0
+    if cls is NerfMM:
+        assert result.K is not None and result.stats["focal_scale"] > 0
+
+
+def test_same_seed_same_numbers():
+    scene = tiny_scene(n=4)
+    cfg = {**Barf.presets["default"], **REDUCED, "steps": 10, "init": "noise"}
+    a = Barf(cfg, "cpu", 3).run(scene, NullRecorder())
+    b = Barf(cfg, "cpu", 3).run(scene, NullRecorder())
+    assert np.array_equal(a.world_from_cam, b.world_from_cam)
+
+
+def test_init_from_results_json_and_holdout(tmp_path):
+    scene = tiny_scene()
+    start = perturb_poses(scene.world_from_cam, 0.01, np.random.default_rng(2))
+    registered = np.array([True, True, True, True, False, True])
+    np.savez(tmp_path / "run.npz", world_from_cam=start, registered=registered, K=scene.K,
+             ref_world_from_cam=scene.world_from_cam)
+    (tmp_path / "run.json").write_text(json.dumps({"n_images": scene.n_images}))
+    cfg = {**Nerf.presets["default"], **REDUCED, "init": str(tmp_path / "run.json"), "holdout_every": 3,
+           "test_pose_steps": 5}
+    result = Nerf(cfg, "cpu", 0).run(scene, NullRecorder())
+    # image 4 was not registered by the earlier run; 0 and 3 are held out
+    assert result.registered.tolist() == [False, True, True, False, False, True]
+    assert np.allclose(result.world_from_cam[result.registered], start[result.registered], atol=1e-5)
+    assert np.isfinite(result.stats["psnr_test"])
+
+
+def test_bad_init_is_one_line_error(tmp_path):
+    from harness.errors import HarnessError
+
+    cfg = {**Barf.presets["default"], **REDUCED, "init": str(tmp_path / "missing.json")}
+    with pytest.raises(HarnessError, match="not found"):
+        Barf(cfg, "cpu", 0).run(tiny_scene(), NullRecorder())
+    cfg["init"] = "no-such-method"
+    with pytest.raises(HarnessError, match="init=no-such-method"):
+        Barf(cfg, "cpu", 0).run(tiny_scene(), NullRecorder())
