@@ -7,6 +7,9 @@ The largest reconstruction is returned; images it does not contain are unregiste
 
 Pixel convention: COLMAP puts the centre of the top-left pixel at (0.5, 0.5), the harness at (0, 0), so
 cx_colmap = cx + 0.5 (likewise cy) and COLMAP keypoints are shifted by -0.5 before they are logged.
+Determinism: images are imported into the database in scene order before the (multi-threaded) extraction,
+so image and camera ids never depend on thread timing; with that, runs with the same seed give the same poses
+(to ~1e-15) on all cores. Everything runs on the CPU (the `device` argument is ignored).
 Written against pycolmap 4.2.1 (image.cam_from_world() is a method there; options live in
 FeatureExtractionOptions / FeatureMatchingOptions / IncrementalPipelineOptions / GlobalPipelineOptions).
 """
@@ -244,9 +247,18 @@ class _NullRecorder:
 class ColmapIncremental(_ColmapBase):
     name = "colmap"
     description = "COLMAP incremental SfM via pycolmap (SIFT, exhaustive matching, known intrinsics)"
+    # COLMAP's own mapper thresholds by default; "sparse" relaxes image registration for sparse rings with
+    # few matches per pair (templeSparseRing: 13/16 registered in 2 models by default, 16/16 with "sparse").
+    _MAPPER_DEFAULT = {
+        "min_model_size": 3,
+        "init_min_num_inliers": 100,
+        "abs_pose_min_num_inliers": 30,
+        "abs_pose_min_inlier_ratio": 0.25,
+    }
     presets = {
-        "default": {**_COMMON_DEFAULT, "min_model_size": 3, "init_min_num_inliers": 100},
-        "fast": {**_COMMON_DEFAULT, "max_num_features": 4096, "min_model_size": 3, "init_min_num_inliers": 100},
+        "default": {**_COMMON_DEFAULT, **_MAPPER_DEFAULT},
+        "fast": {**_COMMON_DEFAULT, **_MAPPER_DEFAULT, "max_num_features": 4096},
+        "sparse": {**_COMMON_DEFAULT, **_MAPPER_DEFAULT, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1},
     }
 
     def _map(self, pycolmap, db_path, image_dir, out_dir, threads):
@@ -263,6 +275,8 @@ class ColmapIncremental(_ColmapBase):
         opts.mapper.num_threads = threads
         opts.mapper.random_seed = self.seed
         opts.mapper.init_min_num_inliers = int(self.config["init_min_num_inliers"])
+        opts.mapper.abs_pose_min_num_inliers = int(self.config["abs_pose_min_num_inliers"])
+        opts.mapper.abs_pose_min_inlier_ratio = float(self.config["abs_pose_min_inlier_ratio"])
         opts.triangulation.random_seed = self.seed
         return pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
 
