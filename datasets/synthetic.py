@@ -8,8 +8,8 @@ Three trajectories (registered as synthetic-forward / -orbit / -walk):
 Every scene sits inside a textured room (an inside-out box), so every pixel hits a surface (finite depth).
 Textures are non-repeating: multi-octave value noise plus random discs, rings, lines and rectangles, baked
 per surface at a texel density about matching the pixel footprint, sampled bilinearly. Shading is lambertian
-with fixed lights (view independent: brightness constancy holds). Colour is 2 x 2 supersampled; depth is the
-z-depth at pixel centres.
+with fixed lights (view independent: brightness constancy holds). Pixels at surface edges get 2 x 2 extra
+colour samples (adaptive antialiasing); depth is the z-depth at pixel centres.
 
 Same options -> same arrays (numpy Generator seeded by `seed`). Results are cached on disk by a hash of
 (GENERATOR_VERSION, options) under $HARNESS_CACHE/synthetic (default ~/.cache/pose-harness/synthetic).
@@ -464,7 +464,7 @@ def load(
     trajectory jitter. pose_noise: extra random jitter added to the generated trajectory (rotation std
     `pose_noise` degrees, centre std `pose_noise` % of the scene depth); the reference poses ARE the jittered
     poses, so they stay exact. fov: horizontal field of view [deg], unless focal [px] > 0. supersample:
-    s x s colour samples per pixel (antialiasing). n_points: reference 3D points on visible surfaces.
+    s x s extra colour samples in pixels at surface edges (1 = no antialiasing). n_points: reference 3D points on visible surfaces.
     cache: reuse / write $HARNESS_CACHE/synthetic/<key>.npz (default ~/.cache/pose-harness/synthetic).
     String values (from `--set`) are coerced to these types.
     """
@@ -506,6 +506,7 @@ def _write_atomic(path: Path, arrays: dict) -> None:
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, **arrays)
+            os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache is shareable
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
