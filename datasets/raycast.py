@@ -204,28 +204,43 @@ def surface_coordinates(points: np.ndarray, prim: Primitive) -> tuple[np.ndarray
 
 @dataclass
 class TextureAtlas:
-    """Surface textures packed in one flat array so all samples are gathered in one vectorised step.
+    """Surface textures with mip levels packed in one flat array, so all samples gather in one vectorised step.
 
-    texels: (T, 3) uint8, offset / width / height: (S,) int64 per surface (row-major texture at offset).
+    texels: (T, 3) uint8; offset / width / height: (S * n_levels,) int64, entry s * n_levels + l is level l of
+    surface s (row-major at offset; level l is level 0 downsampled by 2^l, at least 4 texels a side).
     """
 
     texels: np.ndarray
     offset: np.ndarray
     width: np.ndarray
     height: np.ndarray
+    n_levels: int = 1
 
     @classmethod
-    def from_textures(cls, textures: list[np.ndarray]) -> "TextureAtlas":
-        heights = np.array([t.shape[0] for t in textures], dtype=np.int64)
-        widths = np.array([t.shape[1] for t in textures], dtype=np.int64)
-        offsets = np.concatenate([[0], np.cumsum(heights * widths)[:-1]]).astype(np.int64)
-        texels = np.concatenate([t.reshape(-1, 3) for t in textures])
-        return cls(texels, offsets, widths, heights)
+    def from_textures(cls, textures: list[np.ndarray], n_levels: int = 4) -> "TextureAtlas":
+        import cv2  # only for the pyramid (Gaussian 5-tap then decimation)
 
-    def sample(self, surface: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Bilinear colours (M, 3) float32 in [0, 255] at (u, v) in [0, 1]^2 of the given surfaces (M,)."""
-        w = self.width[surface]
-        h = self.height[surface]
+        levels = []
+        for tex in textures:
+            level = tex
+            for _ in range(n_levels):
+                levels.append(level)
+                if min(level.shape[:2]) >= 8:
+                    level = cv2.pyrDown(level)
+        heights = np.array([t.shape[0] for t in levels], dtype=np.int64)
+        widths = np.array([t.shape[1] for t in levels], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(heights * widths)[:-1]]).astype(np.int64)
+        texels = np.concatenate([t.reshape(-1, 3) for t in levels])
+        return cls(texels, offsets, widths, heights, n_levels)
+
+    def texels_per_unit(self, surface: np.ndarray, extents: np.ndarray) -> np.ndarray:
+        """Level-0 texel density (texels per world unit) of surfaces (M,) with world extents (M, 2) (u, v)."""
+        k = surface * self.n_levels
+        return 0.5 * (self.width[k] / extents[:, 0] + self.height[k] / extents[:, 1])
+
+    def _bilinear(self, index: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        w = self.width[index]
+        h = self.height[index]
         # texel centres at (i + 0.5) / w, clamped at the borders
         x = np.clip(u * w - 0.5, 0.0, w - 1)
         y = np.clip(v * h - 0.5, 0.0, h - 1)
@@ -235,7 +250,7 @@ class TextureAtlas:
         y1 = np.minimum(y0 + 1, h - 1)
         fx = (x - x0).astype(np.float32)[:, None]
         fy = (y - y0).astype(np.float32)[:, None]
-        base = self.offset[surface]
+        base = self.offset[index]
         tex = self.texels
         c00 = tex[base + y0 * w + x0].astype(np.float32)
         c01 = tex[base + y0 * w + x1].astype(np.float32)
@@ -244,6 +259,25 @@ class TextureAtlas:
         top = c00 + (c01 - c00) * fx
         bottom = c10 + (c11 - c10) * fx
         return top + (bottom - top) * fy
+
+    def sample(self, surface: np.ndarray, u: np.ndarray, v: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        """Colours (M, 3) float32 in [0, 255] at (u, v) in [0, 1]^2 of surfaces (M,).
+
+        level: (M,) mip level (log2 of the pixel footprint in level-0 texels); trilinear between levels.
+        None: bilinear on level 0.
+        """
+        if level is None or self.n_levels == 1:
+            return self._bilinear(surface * self.n_levels, u, v)
+        level = np.clip(level, 0.0, self.n_levels - 1)
+        l0 = np.floor(level).astype(np.int64)
+        l1 = np.minimum(l0 + 1, self.n_levels - 1)
+        f = (level - l0).astype(np.float32)[:, None]
+        base = surface * self.n_levels
+        c0 = self._bilinear(base + l0, u, v)
+        blend = f[:, 0] > 0
+        if np.any(blend):
+            c0[blend] += (self._bilinear(base[blend] + l1[blend], u[blend], v[blend]) - c0[blend]) * f[blend]
+        return c0
 
 
 def pixel_rays(K: np.ndarray, world_from_cam: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,8 @@ Three trajectories (registered as synthetic-forward / -orbit / -walk):
   walk     sideways walk past a facade with relief (pillars, ledges, ornaments), small jitter.
 Every scene sits inside a textured room (an inside-out box), so every pixel hits a surface (finite depth).
 Textures are non-repeating: multi-octave value noise plus random discs, rings, lines and rectangles, baked
-per surface at a texel density about matching the pixel footprint, sampled bilinearly. Shading is lambertian
+per surface at a texel density about matching the pixel footprint where it is seen closest, with mip levels
+sampled trilinearly by each pixel's footprint (so distant and grazing surfaces do not alias). Shading is lambertian
 with fixed lights (view independent: brightness constancy holds). Pixels at surface edges get 2 x 2 extra
 colour samples (adaptive antialiasing); depth is the z-depth at pixel centres.
 
@@ -33,7 +34,7 @@ from harness.geometry import intrinsics_matrix, look_at, scale_intrinsics, so3_e
 from harness.scene import Provenance, Scene
 
 # Bump when the rendered output for the same options changes (invalidates caches).
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 TRAJECTORIES = ("forward", "orbit", "walk")
 
@@ -55,6 +56,8 @@ _LIGHTS = np.array([[0.45, -0.35, 0.82], [-0.6, 0.5, 0.62]])
 _LIGHTS = _LIGHTS / np.linalg.norm(_LIGHTS, axis=1, keepdims=True)
 _LIGHT_WEIGHTS = np.array([0.45, 0.2])
 _AMBIENT = 0.45
+# mip level bias: < 0 keeps some texture detail (SIFT) at the cost of a little aliasing (flow)
+_MIP_BIAS = 0.5
 
 # --------------------------------------------------------------------------------------------------
 # Textures
@@ -293,8 +296,12 @@ def _cull(rects, uv: np.ndarray) -> list[np.ndarray | None]:
     return out
 
 
-def _hits(prims, surface_base, origin, dirs, t, prim_idx, atlas: TextureAtlas | None):
-    """Global surface id (M,) and shaded colour (M, 3) float32 (None without atlas) of cast rays."""
+def _hits(prims, surface_base, origin, dirs, t, prim_idx, atlas: TextureAtlas | None, focal: float = 1.0):
+    """Global surface id (M,) and shaded colour (M, 3) float32 (None without atlas) of cast rays.
+
+    The mip level is log2 of the pixel footprint in texels: z / focal world units across, stretched by
+    1 / sqrt(cos) of the incidence angle (a compromise between aliasing and blur at grazing angles).
+    """
     surface = np.full(len(dirs), -1, np.int64)
     colour = None if atlas is None else np.zeros((len(dirs), 3), np.float32)
     for k, prim in enumerate(prims):
@@ -305,7 +312,12 @@ def _hits(prims, surface_base, origin, dirs, t, prim_idx, atlas: TextureAtlas | 
         surf, u, v, normal = surface_coordinates(pts, prim)
         surface[idx] = surface_base[k] + surf
         if atlas is not None:
-            colour[idx] = atlas.sample(surface[idx], u, v) * _shade(normal)[:, None]
+            d = dirs[idx]
+            cos = np.abs(np.einsum("ij,ij->i", normal, d)) / np.linalg.norm(d, axis=1)
+            extents = np.asarray(prim.surface_extents(), dtype=np.float64)[surf]
+            footprint = atlas.texels_per_unit(surface[idx], extents) * t[idx] / (focal * np.sqrt(np.maximum(cos, 0.02)))
+            level = np.log2(np.maximum(footprint, 1e-6)) - _MIP_BIAS
+            colour[idx] = atlas.sample(surface[idx], u, v, level) * _shade(normal)[:, None]
     return surface, colour
 
 
@@ -324,7 +336,8 @@ def render_view(prims, atlas: TextureAtlas | None, K: np.ndarray, world_from_cam
     uv = pixel_grid(width, height, 1).reshape(-1, 2)
     dirs = _camera_rays(K, world_from_cam, uv)
     t, prim_idx = cast_rays(origin, dirs, prims, _cull(rects, uv))
-    surface, colour = _hits(prims, surface_base, origin, dirs, t, prim_idx, atlas)
+    focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+    surface, colour = _hits(prims, surface_base, origin, dirs, t, prim_idx, atlas, focal)
     depth = t.reshape(height, width).astype(np.float32)
     surface = surface.reshape(height, width)
     if atlas is None:
@@ -346,7 +359,7 @@ def render_view(prims, atlas: TextureAtlas | None, K: np.ndarray, world_from_cam
             sub_uv = (np.stack([cols, rows], -1)[:, None, :] + np.stack([ou.ravel(), ov.ravel()], -1)[None]).reshape(-1, 2)
             sub_dirs = _camera_rays(K, world_from_cam, sub_uv)
             ts, ps = cast_rays(origin, sub_dirs, prims, _cull(rects, sub_uv))
-            _, sub_colour = _hits(prims, surface_base, origin, sub_dirs, ts, ps, atlas)
+            _, sub_colour = _hits(prims, surface_base, origin, sub_dirs, ts, ps, atlas, focal)
             mean = sub_colour.reshape(len(rows), ss * ss, 3).sum(1)
             colour[rows, cols] = (mean + colour[rows, cols]) / (ss * ss + 1)
     image = np.clip(np.round(colour), 0, 255).astype(np.uint8)

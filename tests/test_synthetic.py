@@ -133,9 +133,9 @@ def test_flow_identity_is_zero(small_scene):
 def test_flow_warp_matches_image(small_scene):
     """Warping image j by the GT flow into view i reproduces image i on valid pixels.
 
-    Tolerance over valid pixels: median absolute error < 4 and mean < 10 grey levels (of 255). The residual
-    comes from bilinear resampling of high-frequency texture (worst on the floor seen at grazing angles in the
-    orbit) and antialiased edges; measured at 128 x 96: medians 0.7-3.7, means 2.5-9.9; zero flow: means 19-57.
+    Tolerance over valid pixels: median absolute error < 4 and mean < 8 grey levels (of 255). The residual
+    comes from resampling high-frequency texture (worst on the floor seen at grazing angles in the orbit) and
+    antialiased edges; measured at 128 x 96: medians 1.0-2.7, means 2.4-5.5; with zero flow: means 17-46.
     """
     s = small_scene
     h, w = s.depth.shape[1:]
@@ -146,7 +146,7 @@ def test_flow_warp_matches_image(small_scene):
         warped = cv2.remap(s.images[j], uu + flow[..., 0], vv + flow[..., 1], cv2.INTER_LINEAR)
         err = np.abs(warped.astype(np.float32) - s.images[i].astype(np.float32)).mean(-1)
         assert np.median(err[valid]) < 4.0, f"{s.name} {i}->{j}: median abs error {np.median(err[valid]):.2f}"
-        assert err[valid].mean() < 10.0, f"{s.name} {i}->{j}: mean abs error {err[valid].mean():.2f}"
+        assert err[valid].mean() < 8.0, f"{s.name} {i}->{j}: mean abs error {err[valid].mean():.2f}"
         # the zero flow is much worse: the test can fail
         zero_err = np.abs(s.images[j].astype(np.float32) - s.images[i].astype(np.float32)).mean(-1)
         assert zero_err[valid].mean() > 2 * err[valid].mean()
