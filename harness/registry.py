@@ -48,6 +48,7 @@ def register_method(name: str, target: str, description: str) -> None:
 
 register_method("colmap", "methods.colmap:ColmapIncremental", "COLMAP incremental SfM via pycolmap (SIFT, exhaustive matching, known intrinsics)")
 register_method("glomap", "methods.colmap:ColmapGlobal", "GLOMAP global SfM via pycolmap.global_mapping (SIFT, exhaustive matching, known intrinsics)")
+register_method("sfm", "methods.sfm.method:SfM", "classical incremental SfM written here (SIFT or given matches, 5-/8-point, PnP, sparse BA; preset seed = course pipeline)")
 
 
 LLFF_SOURCE = "download nerf_llff_data.zip from the NeRF authors' Google Drive (see README 'Data') and unpack it under the data root"

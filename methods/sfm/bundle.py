@@ -137,8 +137,8 @@ def bundle_adjust(
     rho0 = _robust_cost(r0, loss, f_scale)
     return BundleResult(
         cam_from_world=make_pose(R, t), points=X, initial_cost=rho0, final_cost=float(res.cost),
-        initial_rmse_px=float(np.sqrt(np.mean(r0.reshape(-1, 2) ** 2) * 2)) if M else 0.0,
-        final_rmse_px=float(np.sqrt(np.mean(res.fun.reshape(-1, 2) ** 2) * 2)) if M else 0.0,
+        initial_rmse_px=float(np.sqrt(np.mean(np.sum(r0.reshape(-1, 2) ** 2, 1)))) if M else 0.0,
+        final_rmse_px=float(np.sqrt(np.mean(np.sum(res.fun.reshape(-1, 2) ** 2, 1)))) if M else 0.0,
         nfev=int(res.nfev),
     )
 
@@ -156,3 +156,138 @@ def _robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
     else:
         rho = z
     return float(0.5 * f_scale**2 * np.sum(rho))
+
+
+def _irls_weights(sq_norm: np.ndarray, loss: str, f_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-observation robust cost rho (M,) [px^2, scaled like least_squares] and IRLS weight rho'(z)."""
+    z = sq_norm / f_scale**2
+    if loss == "linear":
+        return z, np.ones_like(z)
+    if loss == "huber":
+        return np.where(z <= 1, z, 2 * np.sqrt(z) - 1), np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-300)))
+    if loss == "soft_l1":
+        s = np.sqrt(1 + z)
+        return 2 * (s - 1), 1.0 / s
+    if loss == "cauchy":
+        return np.log1p(z), 1.0 / (1 + z)
+    raise ValueError(f"unknown loss {loss!r}")
+
+
+def bundle_adjust_schur(
+    cam_from_world: np.ndarray,
+    points: np.ndarray,
+    obs_cam: np.ndarray,
+    obs_point: np.ndarray,
+    obs_uv: np.ndarray,
+    K: np.ndarray,
+    fixed_cams: np.ndarray | list[int] = (0,),
+    loss: str = "soft_l1",
+    f_scale: float = 1.0,
+    max_iters: int = 50,
+    ftol: float = 1e-6,
+) -> BundleResult:
+    """The same problem as `bundle_adjust`, solved by this project's Levenberg-Marquardt with the Schur
+    complement on the camera block (dense (6C, 6C) reduced system, 3x3 point blocks inverted in batch) and
+    IRLS for the robust loss (weights rho'(|r|^2 / f^2) per observation, the residual's two coordinates
+    together). Same parametrisation and gauge as `bundle_adjust`; much faster for the few-camera,
+    many-point problems here because it avoids scipy's iterative lsmr on a (2M, 6C + 3P) matrix."""
+    cam_from_world = np.asarray(cam_from_world, np.float64)
+    X = np.asarray(points, np.float64).copy()
+    obs_cam = np.asarray(obs_cam, np.int64)
+    obs_point = np.asarray(obs_point, np.int64)
+    obs_uv = np.asarray(obs_uv, np.float64)
+    C, P, M = len(cam_from_world), len(X), len(obs_cam)
+    free = np.ones(C, bool)
+    free[np.asarray(list(fixed_cams), np.int64)] = False
+    slot = -np.ones(C, np.int64)
+    slot[free] = np.arange(free.sum())
+    nf = int(free.sum())
+    R = cam_from_world[:, :3, :3].copy()
+    t = cam_from_world[:, :3, 3].copy()
+    Kobs = K[obs_cam]
+    oslot = slot[obs_cam]
+    ofree = oslot >= 0
+    # sparsity of W (camera-point coupling) for the Schur complement S = U - W V^-1 W^T, built once
+    f_idx = np.flatnonzero(ofree)
+    w_rows = (6 * oslot[f_idx][:, None, None] + np.arange(6)[None, :, None]).repeat(3, 2).ravel()
+    w_cols = (3 * obs_point[f_idx][:, None, None] + np.arange(3)[None, None, :]).repeat(6, 1).ravel()
+    v_rows = (3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2).ravel()
+    v_cols = (3 * np.arange(P)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, 1).ravel()
+
+    def residuals(R, t, X):
+        p = np.einsum("mij,mj->mi", R[obs_cam], X[obs_point]) + t[obs_cam]
+        h = np.einsum("mij,mj->mi", Kobs, p)
+        uv = h[:, :2] / h[:, 2:3]
+        return uv - obs_uv, p, uv, h[:, 2]
+
+    def cost_of(r):
+        rho, w = _irls_weights(np.sum(r**2, 1), loss, f_scale)
+        return 0.5 * f_scale**2 * float(np.sum(rho)), w
+
+    r, p, uv, wz = residuals(R, t, X)
+    cost, w = cost_of(r)
+    initial_cost = cost
+    initial_rmse = float(np.sqrt(np.mean(np.sum(r**2, 1)))) if M else 0.0
+    lam = 1e-3
+    it = 0
+    for it in range(1, max_iters + 1):
+        Jp = (Kobs[:, :2, :] - uv[:, :, None] * Kobs[:, 2:3, :]) / wz[:, None, None]  # (M, 2, 3)
+        JX = Jp @ R[obs_cam]
+        # left perturbation at delta = 0: d(exp(d) R X)/dd = -[R X]x
+        Jrot = -Jp @ hat(p - t[obs_cam])
+        Jc = np.concatenate([Jrot, Jp], 2)  # (M, 2, 6)
+        wr = w[:, None] * r
+        # point blocks
+        V = np.zeros((P, 3, 3))
+        np.add.at(V, obs_point, np.einsum("mki,mkj->mij", JX * w[:, None, None], JX))
+        gp = np.zeros((P, 3))
+        np.add.at(gp, obs_point, np.einsum("mki,mk->mi", JX, wr))
+        U = np.zeros((nf, 6, 6))
+        gc = np.zeros((nf, 6))
+        Jcf = Jc[ofree]
+        np.add.at(U, oslot[ofree], np.einsum("mki,mkj->mij", Jcf * w[ofree, None, None], Jcf))
+        np.add.at(gc, oslot[ofree], np.einsum("mki,mk->mi", Jcf, wr[ofree]))
+        Wm = np.einsum("mki,mkj->mij", Jcf * w[ofree, None, None], JX[ofree])  # (Mf, 6, 3)
+        Wsp = sp.csr_matrix((Wm.ravel(), (w_rows, w_cols)), shape=(6 * nf, 3 * P))
+        improved = False
+        converged = False
+        for _ in range(10):
+            Vd = V + lam * (np.einsum("pii->pi", V)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+            Vinv = np.linalg.inv(Vd)
+            if nf:
+                Ud = U + lam * (np.einsum("cii->ci", U)[:, :, None] * np.eye(6) + 1e-9 * np.eye(6))
+                Vsp = sp.csr_matrix((Vinv.ravel(), (v_rows, v_cols)), shape=(3 * P, 3 * P))
+                WV = Wsp @ Vsp
+                S = sp.block_diag(list(Ud)).toarray() - (WV @ Wsp.T).toarray()
+                rhs = gc.ravel() - WV @ gp.ravel()
+                try:
+                    dc = -np.linalg.solve(S, rhs).reshape(nf, 6)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                # dp = -V^-1 (gp + W^T dc)
+                t_p = gp + (Wsp.T @ dc.ravel()).reshape(P, 3)
+            else:
+                dc = np.zeros((0, 6))
+                t_p = gp
+            dX = -np.einsum("pij,pj->pi", Vinv, t_p)
+            R_new = R.copy()
+            t_new = t.copy()
+            R_new[free] = so3_exp(dc[:, :3]) @ R[free]
+            t_new[free] = t[free] + dc[:, 3:]
+            X_new = X + dX
+            r_new, p_new, uv_new, wz_new = residuals(R_new, t_new, X_new)
+            cost_new, w_new = cost_of(r_new)
+            if np.isfinite(cost_new) and cost_new < cost:
+                converged = (cost - cost_new) < ftol * cost
+                R, t, X = R_new, t_new, X_new
+                r, p, uv, wz, w = r_new, p_new, uv_new, wz_new, w_new
+                cost = cost_new
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or converged:
+            break
+    final_rmse = float(np.sqrt(np.mean(np.sum(r**2, 1)))) if M else 0.0
+    return BundleResult(make_pose(R, t), X, initial_cost, cost, initial_rmse, final_rmse, it)

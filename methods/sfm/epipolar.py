@@ -72,9 +72,11 @@ def fundamental_8point(uv_a: np.ndarray, uv_b: np.ndarray) -> np.ndarray:
     xa = homogeneous(uv_a) @ Ta.T
     xb = homogeneous(uv_b) @ Tb.T
     A = _design_8point(xa, xb)
-    _, s, Vt = np.linalg.svd(A, full_matrices=True)
-    s_full = np.zeros(9)
-    s_full[: len(s)] = s
+    if len(A) < 9:  # pad so that the thin SVD still returns all 9 right singular vectors
+        A = np.concatenate([A, np.zeros((9 - len(A), 9))])
+    # thin SVD: full_matrices=True would build an N x N U
+    _, s, Vt = np.linalg.svd(A, full_matrices=False)
+    s_full = s
     if s_full[7] < _RANK_TOL * s_full[0]:
         raise DegenerateError(
             "fundamental_8point: design matrix rank < 8 (points on a plane, pure rotation or repeated points)"
@@ -115,7 +117,7 @@ def _homography_batch(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     r1 = np.concatenate([z, -xb[..., 2:3] * xa, xb[..., 1:2] * xa], -1)
     r2 = np.concatenate([xb[..., 2:3] * xa, z, -xb[..., 0:1] * xa], -1)
     A = np.concatenate([r1, r2], 1)
-    _, _, Vt = np.linalg.svd(A)
+    _, _, Vt = np.linalg.svd(A, full_matrices=A.shape[1] < 9)  # thin SVD unless the sample is minimal
     return Vt[:, -1].reshape(B, 3, 3)
 
 
@@ -212,11 +214,14 @@ def ransac_fundamental(
     return F / np.linalg.norm(F), mask
 
 
-def homography_inlier_ratio(uv_a, uv_b, threshold_px: float, rng: np.random.Generator) -> float:
-    """Fraction of the matches a RANSAC homography explains (near 1: plane or pure rotation)."""
+def homography_inlier_ratio(uv_a, uv_b, threshold_px: float, rng: np.random.Generator, max_iters: int = 256) -> float:
+    """Fraction of the matches a RANSAC homography explains (near 1: plane or pure rotation).
+
+    Only ratios near 1 matter, and then a random 4-sample is all-inlier with probability >= 0.9^4, so a
+    few hundred samples suffice (more would only refine ratios that are low anyway)."""
     if len(uv_a) < 4:
         return 1.0
-    _, mask = ransac_homography(uv_a, uv_b, threshold_px, rng)
+    _, mask = ransac_homography(uv_a, uv_b, threshold_px, rng, max_iters=max_iters)
     return float(mask.mean())
 
 

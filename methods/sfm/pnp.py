@@ -68,7 +68,7 @@ def pnp_linear(X: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
         raise DegenerateError("pnp_linear: the 3D points are (nearly) coplanar; the 6-point DLT is degenerate")
     mu, s = _normalise_points3d(X)
     A = _dlt_rows(s * (X - mu), normalised_coords(uv, K))
-    _, sv, Vt = np.linalg.svd(A)
+    _, sv, Vt = np.linalg.svd(A, full_matrices=False)  # 2N >= 12 rows: the thin SVD has all 12 vectors
     if sv[10] < 1e-9 * sv[0]:
         raise DegenerateError("pnp_linear: design matrix rank < 11")
     return _pose_from_dlt(Vt[-1].reshape(1, 3, 4), mu, s)[0]

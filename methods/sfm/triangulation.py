@@ -110,3 +110,52 @@ def triangulation_angles(centres: np.ndarray, X: np.ndarray, visible: np.ndarray
             c = np.clip(np.sum(rays[a, both] * rays[b, both], -1), -1.0, 1.0)
             best[both] = np.maximum(best[both], np.degrees(np.arccos(c)))
     return best
+
+
+def triangulate_linear_grouped(P_obs: np.ndarray, uv_obs: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:
+    """Multi-view DLT for points with different numbers of views, all at once.
+
+    P_obs: (M, 3, 4) projection matrix of each observation, uv_obs: (M, 2), group: (M,) point index in
+    [0, n_groups). Missing views are zero rows of the padded system (they do not change its null vector).
+    Returns (n_groups, 3); points with < 2 observations or at infinity are NaN.
+    """
+    P_obs = P_obs / np.linalg.norm(P_obs, axis=(1, 2), keepdims=True)
+    order = np.argsort(group, kind="stable")
+    g = group[order]
+    counts = np.bincount(g, minlength=n_groups)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(len(g)) - start[g]
+    vmax = int(counts.max()) if len(counts) else 0
+    A = np.zeros((n_groups, 2 * max(vmax, 2), 4))
+    Po = P_obs[order]
+    uv = uv_obs[order]
+    A[g, 2 * rank] = uv[:, 0:1] * Po[:, 2] - Po[:, 0]
+    A[g, 2 * rank + 1] = uv[:, 1:2] * Po[:, 2] - Po[:, 1]
+    _, _, Vt = np.linalg.svd(A, full_matrices=False)
+    Xh = Vt[:, -1, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = Xh[:, :3] / Xh[:, 3:4]
+    X[(np.abs(Xh[:, 3]) < 1e-12) | (counts < 2)] = np.nan
+    return X
+
+
+def max_ray_angles_grouped(centres_obs: np.ndarray, X: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Largest angle [degrees] between the viewing rays of each point; centres_obs (M, 3) the centre of the
+    camera of each observation, X (G, 3), group (M,). Uses the two rays farthest apart from the mean ray
+    (exact for 2 views, a tight lower bound otherwise)."""
+    rays = X[group] - centres_obs
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-300)
+    G = len(X)
+    mean = np.zeros((G, 3))
+    np.add.at(mean, group, rays)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
+    cos_to_mean = np.sum(rays * mean[group], 1)
+    # ray with the smallest cos to the mean, then the largest angle from that ray
+    far = np.full(G, 2.0)
+    np.minimum.at(far, group, cos_to_mean)
+    is_far = cos_to_mean == far[group]
+    far_ray = np.zeros((G, 3))
+    far_ray[group[is_far]] = rays[is_far]
+    c = np.full(G, 1.0)
+    np.minimum.at(c, group, np.sum(rays * far_ray[group], 1))
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))

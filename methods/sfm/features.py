@@ -1,0 +1,201 @@
+"""Front ends: SIFT features + matching on raw images, or the given correspondences of a Scene
+(course matchingI.txt through datasets.matches), and two-view geometric verification of every pair.
+
+Both front ends produce the same `Correspondences`: per image a keypoint table (uv (K_i, 2) pixels,
+pixel-centre convention, colours (K_i, 3) uint8) and per pair (i < j) index arrays into those tables with
+the verified inlier mask. Given matches carry no keypoint ids, so identical pixel positions within an
+image are merged into one keypoint (that is what links pairwise matches into multi-view tracks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from methods.sfm.epipolar import ransac_fundamental, homography_inlier_ratio
+from methods.sfm.errors import DegenerateError
+from methods.sfm.pnp import normalised_coords
+
+
+@dataclass
+class PairMatches2D:
+    """Matches of image i with image j (i < j): keypoint indices (M,), inliers after verification (M,),
+    `kind` "general" (F or E fits, enough parallax), "planar" (a homography explains the inliers: plane or
+    pure rotation) or "failed"; F (3, 3) or None."""
+
+    idx_i: np.ndarray
+    idx_j: np.ndarray
+    inliers: np.ndarray
+    kind: str = "general"
+    F: np.ndarray | None = None
+    h_ratio: float = 0.0
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+@dataclass
+class Correspondences:
+    keypoints: list[np.ndarray]  # per image (K_i, 2)
+    colors: list[np.ndarray]  # per image (K_i, 3) uint8
+    pairs: dict[tuple[int, int], PairMatches2D] = field(default_factory=dict)
+    descriptors: list[np.ndarray] | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# SIFT front end
+
+
+def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Colours (N, 3) uint8 of an RGB image at pixel positions uv (N, 2) (nearest pixel)."""
+    h, w = image.shape[:2]
+    x = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
+    return image[y, x, :3].astype(np.uint8)
+
+
+def sift_features(images: list[np.ndarray], n_features: int = 8000, root_sift: bool = True,
+                  contrast_threshold: float = 0.04) -> Correspondences:
+    """OpenCV SIFT on every image. Descriptors are unit-normalised float32 (RootSIFT when `root_sift`:
+    L1-normalise, square root; better ratio-test behaviour, as COLMAP does)."""
+    import cv2
+
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=contrast_threshold)
+    kps, cols, descs = [], [], []
+    for im in images:
+        gray = cv2.cvtColor(im[..., :3], cv2.COLOR_RGB2GRAY)
+        k, d = sift.detectAndCompute(gray, None)
+        uv = np.array([p.pt for p in k], np.float64).reshape(-1, 2)
+        d = np.zeros((0, 128), np.float32) if d is None else d.astype(np.float32)
+        if root_sift:
+            d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12))
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        kps.append(uv)
+        cols.append(sample_colors(im, uv))
+        descs.append(d.astype(np.float32))
+    return Correspondences(kps, cols, {}, descs)
+
+
+def match_descriptors(d_i: np.ndarray, d_j: np.ndarray, ratio: float = 0.8, mutual: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour matching of unit descriptors (N_i, D), (N_j, D) by one matrix product, with Lowe's
+    ratio test (d1 < ratio d2) and, if `mutual`, the cross check (j's nearest neighbour in i is i).
+    Returns index arrays (M,), (M,)."""
+    if len(d_i) < 2 or len(d_j) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    S = d_i @ d_j.T
+    rows = np.arange(len(d_i))
+    j1 = np.argmax(S, 1)
+    s1 = S[rows, j1].copy()
+    S[rows, j1] = -2.0
+    s2 = S.max(1)
+    S[rows, j1] = s1
+    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+    ok = d1 < ratio * d2
+    if mutual:
+        ok &= np.argmax(S, 0)[j1] == rows
+    return rows[ok], j1[ok]
+
+
+def match_all_pairs(corr: Correspondences, ratio: float = 0.8, mutual: bool = True,
+                    pairs: list[tuple[int, int]] | None = None) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Raw (unverified) matches for every pair i < j (exhaustive unless `pairs` is given)."""
+    n = len(corr.keypoints)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)] if pairs is None else pairs
+    return {(i, j): match_descriptors(corr.descriptors[i], corr.descriptors[j], ratio, mutual) for i, j in pairs}
+
+
+# --------------------------------------------------------------------------------------------------
+# Given-correspondences front end
+
+
+def correspondences_from_scene_matches(scene) -> tuple[Correspondences, dict]:
+    """Scene.matches {(i, j): PairMatches} -> keypoint tables (identical uv in one image merged) and raw
+    index matches {(i, j): (idx_i, idx_j)}."""
+    n = scene.n_images
+    per_image: list[list[np.ndarray]] = [[] for _ in range(n)]
+    per_color: list[list[np.ndarray]] = [[] for _ in range(n)]
+    for (i, j), m in scene.matches.items():
+        per_image[i].append(m.uv_i)
+        per_image[j].append(m.uv_j)
+        per_color[i].append(m.colors)
+        per_color[j].append(m.colors)
+    kps, cols, lookup = [], [], []
+    for i in range(n):
+        if per_image[i]:
+            uv = np.concatenate(per_image[i])
+            c = np.concatenate(per_color[i])
+            key = np.round(uv * 1e3).astype(np.int64)  # merge positions equal to 1e-3 px
+            _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+            kps.append(uv[first])
+            cols.append(c[first].astype(np.uint8))
+            lookup.append(inverse.ravel())
+        else:
+            kps.append(np.zeros((0, 2)))
+            cols.append(np.zeros((0, 3), np.uint8))
+            lookup.append(np.zeros(0, np.int64))
+    raw = {}
+    offset = [0] * n
+    for (i, j), m in scene.matches.items():
+        k = len(m.uv_i)
+        a = lookup[i][offset[i]: offset[i] + k]
+        b = lookup[j][offset[j]: offset[j] + k]
+        offset[i] += k
+        offset[j] += k
+        raw[(i, j) if i < j else (j, i)] = (a, b) if i < j else (b, a)
+    return Correspondences(kps, cols, {}), raw
+
+
+# --------------------------------------------------------------------------------------------------
+# Geometric verification
+
+
+def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
+                threshold_px: float, rng: np.random.Generator, confidence: float = 0.999,
+                max_h_ratio: float = 0.9) -> tuple[np.ndarray, str, np.ndarray | None, float]:
+    """Inliers (M,) of the matches under two-view geometry, the pair kind and F (pixel F, or None).
+
+    estimator: "ransac_f" (own normalised 8-point RANSAC, Sampson distance, seed path) or "usac_magsac"
+    (cv2.findEssentialMat with USAC_MAGSAC on K-normalised coordinates, 5-point solver).
+    """
+    m = len(uv_i)
+    if m < 8:
+        return np.zeros(m, bool), "failed", None, 0.0
+    if estimator == "ransac_f":
+        try:
+            F, inl = ransac_fundamental(uv_i, uv_j, threshold_px, rng, confidence, max_h_ratio=None)
+        except DegenerateError:
+            return np.zeros(m, bool), "failed", None, 0.0
+    elif estimator in ("usac_magsac", "ransac_e"):
+        import cv2
+
+        xi = normalised_coords(uv_i, K_i)
+        xj = normalised_coords(uv_j, K_j)
+        f = 0.5 * (K_i[0, 0] + K_i[1, 1] + K_j[0, 0] + K_j[1, 1]) / 2.0
+        method = cv2.USAC_MAGSAC if estimator == "usac_magsac" else cv2.RANSAC
+        E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=method, prob=confidence,
+                                       threshold=threshold_px / f, maxIters=10000)
+        if E is None or mask is None:
+            return np.zeros(m, bool), "failed", None, 0.0
+        E = E[:3]
+        inl = mask.ravel().astype(bool)
+        F = np.linalg.inv(K_j).T @ E @ np.linalg.inv(K_i)
+    else:
+        raise ValueError(f"unknown verification estimator {estimator!r}")
+    if inl.sum() < 8:
+        return inl, "failed", F, 0.0
+    ratio = homography_inlier_ratio(uv_i[inl], uv_j[inl], threshold_px, rng)
+    return inl, ("planar" if ratio >= max_h_ratio else "general"), F, ratio
+
+
+def verify_all(corr: Correspondences, raw: dict, K: np.ndarray, estimator: str, threshold_px: float,
+               min_inliers: int, rng: np.random.Generator, confidence: float = 0.999, max_h_ratio: float = 0.9) -> None:
+    """Fill corr.pairs with verified matches; pairs below `min_inliers` are kept with kind "failed"."""
+    for (i, j), (a, b) in raw.items():
+        uv_i, uv_j = corr.keypoints[i][a], corr.keypoints[j][b]
+        inl, kind, F, ratio = verify_pair(uv_i, uv_j, K[i], K[j], estimator, threshold_px, rng, confidence, max_h_ratio)
+        if inl.sum() < min_inliers:
+            kind = "failed"
+        corr.pairs[(i, j)] = PairMatches2D(a, b, inl, kind, F, ratio)

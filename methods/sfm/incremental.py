@@ -1,0 +1,416 @@
+"""Incremental reconstruction: tracks from verified matches, initial pair, next-best-view registration by
+PnP, triangulation of new points, outlier filtering and bundle adjustment as the model grows.
+
+State convention: cam_from_world (N, 4, 4) for registered images (world = the first camera of the initial
+pair, baseline of the initial pair = 1), points (T, 3) per track (NaN until triangulated).
+Images that cannot be registered stay unregistered (reported, never an exception).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from harness.geometry import invert_pose
+from methods.sfm.bundle import bundle_adjust, bundle_adjust_schur
+from methods.sfm.epipolar import disambiguate_pose, essential_from_fundamental
+from methods.sfm.errors import DegenerateError
+from methods.sfm.features import Correspondences
+from methods.sfm.pnp import normalised_coords, pnp_nonlinear, pnp_ransac_cv2, pnp_ransac_linear
+from methods.sfm.triangulation import (
+    max_ray_angles_grouped, triangulate_linear_grouped, triangulate_nonlinear, triangulate_linear,
+)
+
+
+@dataclass
+class Tracks:
+    """Multi-view tracks: observation o is keypoint obs_kp[o] of image obs_image[o] in track obs_track[o]."""
+
+    obs_track: np.ndarray
+    obs_image: np.ndarray
+    obs_kp: np.ndarray
+    n_tracks: int
+
+
+def build_tracks(corr: Correspondences, kinds=("general", "planar")) -> Tracks:
+    """Connected components of the verified-match graph (nodes = keypoints). A component holding two
+    keypoints of one image is inconsistent there; only its first keypoint in that image is kept."""
+    n_img = len(corr.keypoints)
+    offs = np.concatenate([[0], np.cumsum([len(k) for k in corr.keypoints])])
+    a_list, b_list = [], []
+    for (i, j), pm in corr.pairs.items():
+        if pm.kind not in kinds:
+            continue
+        a_list.append(offs[i] + pm.idx_i[pm.inliers])
+        b_list.append(offs[j] + pm.idx_j[pm.inliers])
+    n_nodes = int(offs[-1])
+    if not a_list:
+        return Tracks(np.zeros(0, int), np.zeros(0, int), np.zeros(0, int), 0)
+    a = np.concatenate(a_list)
+    b = np.concatenate(b_list)
+    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
+    _, label = connected_components(g, directed=False)
+    deg = np.bincount(np.concatenate([a, b]), minlength=n_nodes)
+    nodes = np.flatnonzero(deg > 0)
+    image = np.searchsorted(offs, nodes, side="right") - 1
+    kp = nodes - offs[image]
+    lab = label[nodes]
+    # one keypoint per (track, image): keep the first
+    key = lab.astype(np.int64) * n_img + image
+    _, first = np.unique(key, return_index=True)
+    keep = np.zeros(len(nodes), bool)
+    keep[first] = True
+    lab, image, kp = lab[keep], image[keep], kp[keep]
+    # tracks need >= 2 images; relabel densely
+    counts = np.bincount(lab)
+    ok = counts[lab] >= 2
+    lab, image, kp = lab[ok], image[ok], kp[ok]
+    uniq, dense = np.unique(lab, return_inverse=True)
+    return Tracks(dense.ravel(), image, kp, len(uniq))
+
+
+@dataclass
+class Reconstruction:
+    cam_from_world: np.ndarray  # (N, 4, 4)
+    registered: np.ndarray  # (N,) bool
+    points: np.ndarray  # (T, 3), NaN = not triangulated
+    obs_active: np.ndarray  # (O,) bool
+    order: list[int] = field(default_factory=list)  # registration order
+    stats: dict = field(default_factory=dict)
+    ba_costs: list = field(default_factory=list)
+    reproj_history: list = field(default_factory=list)
+
+
+class IncrementalMapper:
+    """Runs the reconstruction; `cfg` is the method config (see methods.sfm.method.SfM.presets)."""
+
+    def __init__(self, corr: Correspondences, K: np.ndarray, cfg: dict, rng: np.random.Generator, recorder=None,
+                 images=None, log=print):
+        self.corr = corr
+        self.K = np.asarray(K, np.float64)
+        self.cfg = cfg
+        self.rng = rng
+        self.rec = recorder
+        self.images = images
+        self.log = log
+        self.tracks = build_tracks(corr)
+        n = len(corr.keypoints)
+        t = self.tracks
+        self.obs_uv = np.zeros((len(t.obs_track), 2))
+        for i in range(n):
+            sel = t.obs_image == i
+            self.obs_uv[sel] = corr.keypoints[i][t.obs_kp[sel]]
+        self.obs_color = np.zeros((len(t.obs_track), 3), np.uint8)
+        for i in range(n):
+            sel = t.obs_image == i
+            self.obs_color[sel] = corr.colors[i][t.obs_kp[sel]]
+        self.r = Reconstruction(np.full((n, 4, 4), np.nan), np.zeros(n, bool), np.full((t.n_tracks, 3), np.nan),
+                                np.ones(len(t.obs_track), bool))
+        self.n_ba = 0
+        self.ba_step = 0
+
+    # -- helpers -------------------------------------------------------------------------------------
+    def _P(self, images: np.ndarray) -> np.ndarray:
+        return self.K[images] @ self.r.cam_from_world[images, :3, :]
+
+    def _centres(self, images: np.ndarray) -> np.ndarray:
+        return invert_pose(self.r.cam_from_world[images])[:, :3, 3]
+
+    def _obs_errors(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection error [px] and depth of observations `sel` (indices) of registered images."""
+        t = self.tracks
+        img = t.obs_image[sel]
+        T = self.r.cam_from_world[img]
+        p = np.einsum("mij,mj->mi", T[:, :3, :3], self.r.points[t.obs_track[sel]]) + T[:, :3, 3]
+        h = np.einsum("mij,mj->mi", self.K[img], p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm(h[:, :2] / h[:, 2:3] - self.obs_uv[sel], axis=1)
+        return np.where(np.isfinite(e), e, np.inf), p[:, 2]
+
+    def _usable_obs(self) -> np.ndarray:
+        t = self.tracks
+        return self.r.registered[t.obs_image] & self.r.obs_active
+
+    def triangulate(self, track_ids: np.ndarray | None = None, nonlinear: bool = False, log_name: str | None = None) -> int:
+        """Triangulate tracks (default: every untriangulated track) from the active observations in
+        registered images; keep points in front of all those cameras, with reprojection error below
+        max_reproj_px in every view and a triangulation angle >= min_tri_angle_deg. Returns the count."""
+        t = self.tracks
+        cand = np.isnan(self.r.points[:, 0])
+        if track_ids is not None:
+            m = np.zeros(t.n_tracks, bool)
+            m[track_ids] = True
+            cand &= m
+        use = self._usable_obs() & cand[t.obs_track]
+        cnt = np.bincount(t.obs_track[use], minlength=t.n_tracks)
+        cand &= cnt >= 2
+        use &= cand[t.obs_track]
+        sel = np.flatnonzero(use)
+        if len(sel) == 0:
+            return 0
+        tracks_c = np.flatnonzero(cand)
+        local = np.full(t.n_tracks, -1)
+        local[tracks_c] = np.arange(len(tracks_c))
+        grp = local[t.obs_track[sel]]
+        img = t.obs_image[sel]
+        X = triangulate_linear_grouped(self._P(img), self.obs_uv[sel], grp, len(tracks_c))
+        if nonlinear:
+            X_lin = X.copy()
+            X = self._refine_points_nonlinear(X, sel, grp, img)
+            if self.rec is not None and log_name:
+                okl = np.all(np.isfinite(X_lin), 1)
+                self.rec.log_points(X_lin[okl], None, name=f"{log_name}_linear")
+                self.rec.log_points(X[okl], None, name=f"{log_name}_nonlinear")
+        self.r.points[tracks_c] = X
+        e, z = self._obs_errors(sel)
+        bad_obs = (e > self.cfg["max_reproj_px"]) | (z <= 0)
+        bad = np.zeros(len(tracks_c), bool)
+        np.logical_or.at(bad, grp, bad_obs)
+        ang = max_ray_angles_grouped(self._centres(img), np.nan_to_num(X), grp)
+        bad |= ~np.all(np.isfinite(X), 1) | (ang < self.cfg["min_tri_angle_deg"])
+        self.r.points[tracks_c[bad]] = np.nan
+        return int((~bad).sum())
+
+    def _refine_points_nonlinear(self, X, sel, grp, img):
+        # triangulate_nonlinear wants (V, N) arrays: views = the registered images involved
+        views = np.unique(img)
+        vpos = np.searchsorted(views, img)
+        uv = np.zeros((len(views), len(X), 2))
+        vis = np.zeros((len(views), len(X)), bool)
+        uv[vpos, grp] = self.obs_uv[sel]
+        vis[vpos, grp] = True
+        return triangulate_nonlinear(self._P(views), uv, X, vis)
+
+    def filter_points(self) -> int:
+        """Deactivate observations with large reprojection error or behind the camera; drop points with
+        < 2 active observations or a tiny triangulation angle. Returns the number of observations dropped."""
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
+        e, z = self._obs_errors(sel)
+        bad = (e > self.cfg["max_reproj_px"]) | (z <= 0)
+        self.r.obs_active[sel[bad]] = False
+        sel = sel[~bad]
+        cnt = np.bincount(t.obs_track[sel], minlength=t.n_tracks)
+        ang = np.zeros(t.n_tracks)
+        if len(sel):
+            tr = np.flatnonzero(cnt > 0)
+            local = np.full(t.n_tracks, -1)
+            local[tr] = np.arange(len(tr))
+            ang[tr] = max_ray_angles_grouped(self._centres(t.obs_image[sel]), self.r.points[tr], local[t.obs_track[sel]])
+        drop = has_pt & ((cnt < 2) | (ang < self.cfg["min_tri_angle_deg"]))
+        self.r.points[drop] = np.nan
+        return int(bad.sum())
+
+    def bundle(self, max_nfev: int) -> None:
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
+        if len(sel) == 0:
+            return
+        cams = np.flatnonzero(self.r.registered)
+        cam_pos = -np.ones(len(self.r.registered), int)
+        cam_pos[cams] = np.arange(len(cams))
+        pts = np.flatnonzero(has_pt)
+        pt_pos = -np.ones(t.n_tracks, int)
+        pt_pos[pts] = np.arange(len(pts))
+        fixed = [int(cam_pos[self.r.order[0]])]
+        args = (self.r.cam_from_world[cams], self.r.points[pts], cam_pos[t.obs_image[sel]], pt_pos[t.obs_track[sel]],
+                self.obs_uv[sel], self.K[cams])
+        if self.cfg["ba_solver"] == "schur":
+            res = bundle_adjust_schur(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
+                                      max_iters=max_nfev)
+        else:
+            res = bundle_adjust(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
+                                max_nfev=max_nfev, use_analytic=self.cfg["ba_jacobian"] == "analytic")
+        self.r.cam_from_world[cams] = res.cam_from_world
+        self.r.points[pts] = res.points
+        self.n_ba += 1
+        self.r.ba_costs.append((res.initial_cost, res.final_cost))
+        if self.rec is not None:
+            self.rec.set_step(self.ba_step)
+            self.rec.log_scalar("ba_cost_initial", res.initial_cost)
+            self.rec.log_scalar("ba_cost", res.final_cost)
+            self.rec.log_scalar("ba_rmse_px", res.final_rmse_px)
+            self.ba_step += 1
+
+    def mean_reprojection_error(self) -> float:
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
+        if len(sel) == 0:
+            return float("nan")
+        e, _ = self._obs_errors(sel)
+        return float(np.mean(e))
+
+    def _global_refine(self, max_nfev: int, rounds: int = 2) -> None:
+        for _ in range(rounds):
+            self.bundle(max_nfev)
+            self.triangulate()
+            if self.filter_points() == 0:
+                break
+
+    # -- initial pair ------------------------------------------------------------------------------
+    def _relative_pose(self, i: int, j: int, uv_i, uv_j, F):
+        """b_from_a (4, 4) of image j w.r.t. i from inlier matches, by the configured estimator."""
+        if self.cfg["init_pose"] == "from_f":
+            if F is None:
+                raise DegenerateError("no F for the pair")
+            E = essential_from_fundamental(F, self.K[i], self.K[j])
+            T, _, _ = disambiguate_pose(E, uv_i, uv_j, self.K[i], self.K[j])
+            return T
+        import cv2
+
+        xi = normalised_coords(uv_i, self.K[i])
+        xj = normalised_coords(uv_j, self.K[j])
+        f = np.mean([self.K[i][0, 0], self.K[i][1, 1], self.K[j][0, 0], self.K[j][1, 1]])
+        E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.9999,
+                                       threshold=self.cfg["verify_threshold_px"] / f, maxIters=10000)
+        if E is None:
+            raise DegenerateError("findEssentialMat failed")
+        m = mask.ravel().astype(bool)
+        T, _, _ = disambiguate_pose(E[:3], xi[m], xj[m], np.eye(3), np.eye(3))
+        return T
+
+    def initialise(self) -> bool:
+        pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "general"), reverse=True)
+        if not pairs:
+            pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "planar"), reverse=True)
+        best = None
+        for n_inl, (i, j) in pairs[: self.cfg["init_candidates"]]:
+            pm = self.corr.pairs[(i, j)]
+            uv_i = self.corr.keypoints[i][pm.idx_i[pm.inliers]]
+            uv_j = self.corr.keypoints[j][pm.idx_j[pm.inliers]]
+            try:
+                T = self._relative_pose(i, j, uv_i, uv_j, pm.F)
+            except DegenerateError:
+                continue
+            P = np.stack([self.K[i] @ np.eye(3, 4), self.K[j] @ T[:3]])
+            X = triangulate_linear(P, np.stack([uv_i, uv_j]))
+            Xb = X @ T[:3, :3].T + T[:3, 3]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                e_i = np.linalg.norm(X[:, :2] / X[:, 2:3] @ self.K[i][:2, :2].T + self.K[i][:2, 2] - uv_i, axis=1)
+                e_j = np.linalg.norm(Xb[:, :2] / Xb[:, 2:3] @ self.K[j][:2, :2].T + self.K[j][:2, 2] - uv_j, axis=1)
+            C = -T[:3, :3].T @ T[:3, 3]
+            r1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+            r2 = (X - C) / np.linalg.norm(X - C, axis=1, keepdims=True)
+            ang = np.degrees(np.arccos(np.clip(np.sum(r1 * r2, 1), -1, 1)))
+            good = (X[:, 2] > 0) & (Xb[:, 2] > 0) & (e_i < self.cfg["max_reproj_px"]) & (e_j < self.cfg["max_reproj_px"])
+            good &= ang >= self.cfg["min_tri_angle_deg"]
+            if good.sum() < self.cfg["init_min_points"]:
+                continue
+            med = float(np.median(ang[good]))
+            score = good.sum() * min(1.0, med / self.cfg["init_angle_target_deg"])
+            self.log(f"init candidate ({i},{j}): {n_inl} inliers, {good.sum()} points, median angle {med:.2f} deg")
+            if best is None or score > best[0]:
+                best = (score, i, j, T, med)
+        if best is None:
+            return False
+        _, i, j, T, med = best
+        self.r.cam_from_world[i] = np.eye(4)
+        self.r.cam_from_world[j] = T
+        self.r.registered[[i, j]] = True
+        self.r.order += [i, j]
+        self.r.stats["init_pair"] = (i, j)
+        self.r.stats["init_median_angle_deg"] = med
+        n = self.triangulate(nonlinear=self.cfg["nonlinear_triangulation"], log_name="init_points")
+        self.log(f"initial pair ({i},{j}): {n} points")
+        self._log_progress(i)
+        self._log_progress(j)
+        self._global_refine(self.cfg["ba_max_nfev"])
+        return True
+
+    # -- registration ------------------------------------------------------------------------------
+    def _correspondences_2d3d(self, img: int) -> np.ndarray:
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        return np.flatnonzero((t.obs_image == img) & has_pt[t.obs_track])
+
+    def register_next(self, failed: dict) -> int | None:
+        """Register the unregistered image with the most 2D-3D matches. Returns its index or None."""
+        n = len(self.r.registered)
+        counts = {}
+        for img in range(n):
+            if self.r.registered[img]:
+                continue
+            c = len(self._correspondences_2d3d(img))
+            if c >= self.cfg["min_pnp_inliers"] and c > failed.get(img, -1):
+                counts[img] = c
+        for img in sorted(counts, key=lambda k: -counts[k]):
+            sel = self._correspondences_2d3d(img)
+            X = self.r.points[self.tracks.obs_track[sel]]
+            uv = self.obs_uv[sel]
+            try:
+                if self.cfg["pnp"] == "linear":
+                    T, inl = pnp_ransac_linear(X, uv, self.K[img], self.cfg["pnp_threshold_px"], self.rng)
+                else:
+                    T, inl = pnp_ransac_cv2(X, uv, self.K[img], self.cfg["pnp_threshold_px"], flag=self.cfg["pnp"])
+                if self.cfg["pnp_refine"] and inl.sum() >= 6:
+                    T = pnp_nonlinear(X[inl], uv[inl], self.K[img], T)
+            except DegenerateError as exc:
+                self.log(f"image {img}: PnP failed ({exc})")
+                failed[img] = counts[img]
+                continue
+            if inl.sum() < self.cfg["min_pnp_inliers"]:
+                self.log(f"image {img}: only {inl.sum()} PnP inliers of {len(sel)}")
+                failed[img] = counts[img]
+                continue
+            self.r.cam_from_world[img] = T
+            self.r.registered[img] = True
+            self.r.order.append(img)
+            self.r.obs_active[sel[~inl]] = False
+            self.r.obs_active[sel[inl]] = True
+            self.log(f"registered image {img}: {inl.sum()}/{len(sel)} PnP inliers")
+            return img
+        return None
+
+    def run(self) -> Reconstruction:
+        if not self.initialise():
+            self.log("no initial pair found")
+            return self.r
+        failed: dict = {}
+        last_ba = self.r.registered.sum()
+        while True:
+            img = self.register_next(failed)
+            if img is None:
+                break
+            self.triangulate(self._tracks_of(img))
+            n_reg = int(self.r.registered.sum())
+            if n_reg >= self.cfg["ba_growth"] * last_ba or n_reg <= self.cfg["ba_every_until"]:
+                self._global_refine(self.cfg["ba_max_nfev"], rounds=1)
+                last_ba = n_reg
+            else:
+                self.filter_points()
+            self._log_progress(img)
+        self._global_refine(self.cfg["final_ba_max_nfev"], rounds=3)
+        self.r.stats["mean_reproj_error_px"] = self.mean_reprojection_error()
+        self.r.stats["n_points"] = int(np.isfinite(self.r.points[:, 0]).sum())
+        self.r.stats["n_ba"] = self.n_ba
+        return self.r
+
+    def _tracks_of(self, img: int) -> np.ndarray:
+        return np.unique(self.tracks.obs_track[self.tracks.obs_image == img])
+
+    def point_cloud(self) -> tuple[np.ndarray, np.ndarray]:
+        """Triangulated points (M, 3) and their colours (M, 3) uint8 (from the first observation)."""
+        ok = np.isfinite(self.r.points[:, 0])
+        first = np.full(self.tracks.n_tracks, -1)
+        first[self.tracks.obs_track[::-1]] = np.arange(len(self.tracks.obs_track))[::-1]
+        return self.r.points[ok], self.obs_color[first[ok]]
+
+    def _log_progress(self, img: int) -> None:
+        if self.rec is None:
+            return
+        k = len(self.r.order) - 1
+        self.rec.set_frame(k)
+        h, w = (self.images[img].shape[:2] if self.images is not None else (int(2 * self.K[img][1, 2]), int(2 * self.K[img][0, 2])))
+        self.rec.log_camera(img, invert_pose(self.r.cam_from_world[img]), self.K[img], (w, h))
+        pts, cols = self.point_cloud()
+        self.rec.log_points(pts, cols)
+        err = self.mean_reprojection_error()
+        self.r.reproj_history.append(err)
+        self.rec.log_scalar("reproj_error_px", err)
+        self.rec.log_scalar("n_points", len(pts))

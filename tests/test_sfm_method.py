@@ -1,0 +1,115 @@
+"""Reduced runs of the `sfm` method: given-matches synthetic geometry, a small rendered synthetic scene,
+unregistrable views, and the course unityhall data (real_data)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from harness.geometry import intrinsics_matrix, invert_pose, look_at, project
+from harness.metrics import evaluate_poses
+from harness.scene import PairMatches, Provenance, Scene
+from methods.sfm.method import SfM
+from tests.conftest import require_data
+
+
+def _matches_scene(n_views=6, noise=0.0, outlier_frac=0.0, seed=0, n_points=600, isolated_view=False):
+    """Cameras on an arc around a point cloud; pairwise matches of co-visible points (given-matches format)."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics_matrix(500.0, 500.0, 320.0, 240.0)
+    X = rng.uniform(-1.5, 1.5, (n_points, 3))
+    poses = []
+    for k in range(n_views):
+        a = np.radians(-40 + 80 * k / max(n_views - 1, 1))
+        poses.append(look_at([6 * np.sin(a), -0.5 + 0.2 * np.cos(3 * a), -6 * np.cos(a)], [0, 0, 0], up=[0, -1, 0]))
+    poses = np.stack(poses)
+    uvs, vis = [], []
+    for T in poses:
+        uv, z = project(K, invert_pose(T), X)
+        uvs.append(uv + rng.normal(0, noise, uv.shape))
+        vis.append((z > 0) & np.all((uv > 0) & (uv < [640, 480]), 1) & (rng.random(n_points) < 0.85))
+    matches = {}
+    for i in range(n_views):
+        for j in range(i + 1, n_views):
+            if isolated_view and n_views - 1 in (i, j):
+                continue
+            both = np.flatnonzero(vis[i] & vis[j])
+            uv_i, uv_j = uvs[i][both].copy(), uvs[j][both].copy()
+            n_out = int(outlier_frac * len(both))
+            out = rng.choice(len(both), n_out, replace=False)
+            uv_j[out] = rng.uniform([0, 0], [640, 480], (n_out, 2))
+            matches[(i, j)] = PairMatches(uv_i, uv_j, np.full((len(both), 3), 128, np.uint8))
+    images = [np.zeros((480, 640, 3), np.uint8) for _ in range(n_views)]
+    return Scene("synthetic-matches", [f"{k}.png" for k in range(n_views)], images, np.repeat(K[None], n_views, 0),
+                 poses, Provenance("test", "", "exact"), matches=matches)
+
+
+@pytest.mark.parametrize("preset", ["default", "seed"])
+def test_sfm_matches_noise_free_is_exact(preset):
+    scene = _matches_scene()
+    res = SfM(SfM.presets[preset], "cpu", 0).run(scene, None)
+    assert res.registered.all()
+    m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
+    assert m["ate_rel"] < 1e-6 and m["rot_err_deg"] < 1e-5
+    assert res.stats["mean_reproj_error_px"] < 1e-4
+
+
+@pytest.mark.parametrize("preset", ["default", "seed"])
+def test_sfm_matches_noise_and_outliers(preset):
+    scene = _matches_scene(noise=1.0, outlier_frac=0.3, seed=1)
+    res = SfM(SfM.presets[preset], "cpu", 0).run(scene, None)
+    assert res.registered.all()
+    m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
+    # 1 px noise, ~500 points per view at 6 units, baselines of 1-4 units: errors of order 1e-3 rel
+    assert m["ate_rel"] < 0.01 and m["rot_err_deg"] < 0.2
+    assert res.stats["mean_reproj_error_px"] < 1.5
+
+
+def test_sfm_same_seed_same_numbers():
+    scene = _matches_scene(noise=0.5, outlier_frac=0.2, seed=2)
+    a = SfM(SfM.presets["seed"], "cpu", 3).run(scene, None)
+    b = SfM(SfM.presets["seed"], "cpu", 3).run(scene, None)
+    assert np.array_equal(a.world_from_cam[a.registered], b.world_from_cam[b.registered])
+
+
+def test_sfm_unregistrable_view_is_reported_not_raised():
+    scene = _matches_scene(n_views=5, isolated_view=True)
+    res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
+    assert res.registered[:4].all() and not res.registered[4]
+    assert np.isnan(res.world_from_cam[4]).all()
+
+
+def test_sfm_synthetic_forward_reduced():
+    from harness.registry import load_scene
+
+    scene = load_scene("synthetic-forward", options={"n_views": 8, "width": 320, "height": 240})
+    res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
+    assert res.registered.all()
+    m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
+    assert m["ate_rel"] < 0.02
+    # rot_err_deg of forward-facing views is dominated by the centre-based alignment (near-coplanar centres,
+    # COLMAP gets 0.1-0.8 deg here too); relative rotations between views do not depend on it
+    assert _mean_relative_rotation_error_deg(res.world_from_cam, scene.world_from_cam) < 0.1
+
+
+def _mean_relative_rotation_error_deg(est, ref):
+    from harness.geometry import rotation_angle_between
+
+    errs = []
+    for i in range(len(est)):
+        for j in range(i + 1, len(est)):
+            rel_e = est[i, :3, :3].T @ est[j, :3, :3]
+            rel_r = ref[i, :3, :3].T @ ref[j, :3, :3]
+            errs.append(np.degrees(rotation_angle_between(rel_e, rel_r)))
+    return float(np.mean(errs))
+
+
+@pytest.mark.real_data
+def test_sfm_unityhall_registers_all_views():
+    from harness.registry import load_scene
+
+    root = require_data("rbe549/unityhall").parent.parent
+    scene = load_scene("unityhall", root)
+    res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
+    assert res.registered.all()
+    assert res.stats["mean_reproj_error_px"] < 1.0
