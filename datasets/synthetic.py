@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 
 from datasets.raycast import (Box, Sphere, TextureAtlas, cast_rays, flow_from_depth, image_rect, pixel_grid,
-                              surface_coordinates)
+                              rows_times, surface_coordinates)
 from harness.errors import HarnessError
 from harness.geometry import intrinsics_matrix, look_at, scale_intrinsics, so3_exp
 from harness.scene import Provenance, Scene
 
 # Bump when the rendered output for the same options changes (invalidates caches).
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 
 TRAJECTORIES = ("forward", "orbit", "walk")
 
@@ -274,14 +274,14 @@ def build_textures(rng: np.random.Generator, prims, K: np.ndarray, world_from_ca
 
 def _shade(normals: np.ndarray) -> np.ndarray:
     """View-independent lambertian factor (M,) from unit normals (M, 3)."""
-    lam = np.maximum(normals @ _LIGHTS.T.astype(np.float32), 0.0) @ _LIGHT_WEIGHTS.astype(np.float32)
+    lam = rows_times(np.maximum(rows_times(normals, _LIGHTS.T), 0.0), _LIGHT_WEIGHTS)
     return _AMBIENT + lam
 
 
 def _camera_rays(K: np.ndarray, world_from_cam: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """float32 world directions (M, 3) = R K^-1 [u, v, 1] for pixel positions uv (M, 2) (camera z = 1)."""
     M = (world_from_cam[:3, :3] @ np.linalg.inv(K)).astype(np.float32)
-    return uv.astype(np.float32) @ M[:, :2].T + M[:, 2]
+    return rows_times(uv.astype(np.float32), M[:, :2].T) + M[:, 2]
 
 
 def _cull(rects, uv: np.ndarray) -> list[np.ndarray | None]:
@@ -313,7 +313,7 @@ def _hits(prims, surface_base, origin, dirs, t, prim_idx, atlas: TextureAtlas | 
         surface[idx] = surface_base[k] + surf
         if atlas is not None:
             d = dirs[idx]
-            cos = np.abs(np.einsum("ij,ij->i", normal, d)) / np.linalg.norm(d, axis=1)
+            cos = np.abs((normal * d).sum(axis=1)) / np.sqrt((d * d).sum(axis=1))
             extents = np.asarray(prim.surface_extents(), dtype=np.float64)[surf]
             footprint = atlas.texels_per_unit(surface[idx], extents) * t[idx] / (focal * np.sqrt(np.maximum(cos, 0.02)))
             level = np.log2(np.maximum(footprint, 1e-6)) - _MIP_BIAS
