@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pytest
 
@@ -12,7 +10,6 @@ from datasets.strecha import load as load_strecha
 from harness.geometry import (
     intrinsics_matrix,
     invert_pose,
-    look_at,
     make_pose,
     so3_exp,
     world_from_cam_from_cam_from_world,
@@ -32,13 +29,6 @@ from methods.colmap import (  # noqa: E402
 )
 
 METHODS = [ColmapIncremental, ColmapGlobal]
-
-
-def _has(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
 
 
 # --------------------------------------------------------------------------------------------------
@@ -77,88 +67,17 @@ def test_presets_share_the_default_keys(cls):
 
 
 # --------------------------------------------------------------------------------------------------
-# Synthetic scene (datasets.synthetic when it exists, else a small ray-cast of textured boxes)
-
-
-def _noise_texture(rng: np.random.Generator, size: int) -> np.ndarray:
-    """(size, size, 3) float texture: upsampled random noise at two scales (blobs for SIFT, no repetition).
-
-    The finest cells are 8 texels wide, a few pixels in the views, so nearest sampling does not alias.
-    """
-    import cv2
-
-    tex = np.zeros((size, size, 3), np.float32)
-    for cell, weight in [(32, 0.5), (8, 0.5)]:
-        small = rng.random((size // cell, size // cell, 3)).astype(np.float32)
-        tex += weight * cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
-    return np.clip(tex, 0.0, 1.0)
-
-
-def _raycast_scene(n_views: int = 8, width: int = 320, height: int = 240, seed: int = 0) -> Scene:
-    """Forward-facing views of a textured wall with a textured box in front, by per-pixel ray casting.
-
-    Faces are axis-aligned rectangles (axis, value, (lo0, hi0), (lo1, hi1)) over the other two axes.
-    """
-    rng = np.random.default_rng(seed)
-    faces = [
-        (2, 6.0, (-6.0, 6.0), (-5.0, 5.0)),  # back wall z = 6
-        (1, 1.5, (-6.0, 6.0), (-2.0, 6.0)),  # floor y = 1.5 (y down)
-        (2, 3.0, (-1.0, 0.6), (-0.5, 1.5)),  # box front face
-        (0, -1.0, (-0.5, 1.5), (3.0, 4.2)),  # box left face
-        (0, 0.6, (-0.5, 1.5), (3.0, 4.2)),  # box right face
-        (1, -0.5, (-1.0, 0.6), (3.0, 4.2)),  # box top face
-    ]
-    # 64 texels per metre on every face, one texture per face (no tiling: repeats confuse matching).
-    textures = [_noise_texture(rng, max(128, int(64 * max(r0[1] - r0[0], r1[1] - r1[0])))) for _, _, r0, r1 in faces]
-    f = 0.9 * width
-    K = intrinsics_matrix(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
-    angles = np.linspace(0.0, 2.0 * np.pi, n_views, endpoint=False)
-    centres = np.stack([0.6 * np.cos(angles), 0.3 * np.sin(angles), -0.3 * np.sin(2 * angles)], 1)
-    poses = np.stack([look_at(c, np.array([0.0, 0.3, 4.5]), up=np.array([0.0, -1.0, 0.0])) for c in centres])
-    u, v = np.meshgrid(np.arange(width), np.arange(height))
-    rays_cam = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u, float)], -1).reshape(-1, 3)
-    images = []
-    for pose in poses:
-        dirs = rays_cam @ pose[:3, :3].T
-        origin = pose[:3, 3]
-        best = np.full(len(dirs), np.inf)
-        colour = np.full((len(dirs), 3), 0.5, np.float32)
-        for (axis, value, r0, r1), tex in zip(faces, textures):
-            others = [a for a in range(3) if a != axis]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                depth = (value - origin[axis]) / dirs[:, axis]
-            hit = origin + depth[:, None] * dirs
-            a = (hit[:, others[0]] - r0[0]) / (r0[1] - r0[0])
-            b = (hit[:, others[1]] - r1[0]) / (r1[1] - r1[0])
-            ok = (depth > 1e-6) & (depth < best) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
-            s = tex.shape[0]
-            ti = (a[ok] * (s - 1)).astype(int)
-            tj = (b[ok] * (s - 1)).astype(int)
-            colour[ok] = tex[tj, ti]
-            best[ok] = depth[ok]
-        images.append((colour.reshape(height, width, 3) * 255).astype(np.uint8))
-    return Scene(
-        name="raycast-forward",
-        image_names=[f"view_{i:02d}.png" for i in range(n_views)],
-        images=images,
-        K=np.repeat(K[None], n_views, 0),
-        world_from_cam=poses,
-        provenance=Provenance("synthetic", "tests/test_colmap.py", "exact"),
-    )
+# Synthetic scene
 
 
 @pytest.fixture(scope="module")
 def synthetic_scene() -> Scene:
-    if _has("datasets.synthetic"):
-        from datasets.synthetic import load
+    from datasets.synthetic import load
 
-        return load(trajectory="forward", n_views=8, width=320, height=240)
-    return _raycast_scene()
+    return load(trajectory="forward", n_views=8, width=320, height=240)
 
 
 def _recorder(tmp_path, method: str):
-    if not _has("harness.recording"):
-        return None
     from harness.recording import Recorder
 
     return Recorder(tmp_path / f"{method}.rrd", method=method)
@@ -178,7 +97,7 @@ def test_synthetic_scene_all_registered_and_accurate(cls, synthetic_scene, tmp_p
     n = len(synthetic_scene.images)
     assert result.registered.all(), f"{cls.name}: registered {result.registered.sum()}/{n}"
     err = evaluate_poses(result.world_from_cam, synthetic_scene.world_from_cam, result.registered)
-    # Measured 0.66-0.79 % on synthetic-forward (8 views, 320x240), 0.24-0.31 % on the ray-cast fallback.
+    # Measured 0.66-0.79 % on synthetic-forward (8 views, 320x240).
     assert err["ate_rel"] < 0.015, err
     # The aligned rotation error (about 0.3 deg here) is dominated by the centre-only Sim(3) fit on a small
     # baseline; relative rotations need no alignment and measure the estimate itself (measured <= 0.05 deg).
