@@ -95,6 +95,12 @@ def test_ransac_fundamental_degenerate():
         ransac_fundamental(uv_a, uv_b, 2.0, np.random.default_rng(0))
     with pytest.raises(DegenerateError):
         ransac_fundamental(uv_a[:7], uv_b[:7], 2.0)
+    # pure rotation (no baseline), general 3D points, with noise and outliers
+    X, A, B = _scene()
+    B_rot = make_pose(B[:3, :3], A[:3, 3])
+    uv_a, uv_b, _ = _noisy_matches(X, A, B_rot, 0.5, 0.2)
+    with pytest.raises(DegenerateError):
+        ransac_fundamental(uv_a, uv_b, 2.0, np.random.default_rng(0))
 
 
 def test_essential_pose_and_cheirality_exact():

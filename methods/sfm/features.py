@@ -78,25 +78,37 @@ def sift_features(images: list[np.ndarray], n_features: int = 8000, root_sift: b
     return Correspondences(kps, cols, {}, descs)
 
 
-def match_descriptors(d_i: np.ndarray, d_j: np.ndarray, ratio: float = 0.8, mutual: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def match_descriptors(d_i: np.ndarray, d_j: np.ndarray, ratio: float = 0.8, mutual: bool = True,
+                      chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-neighbour matching of unit descriptors (N_i, D), (N_j, D) by one matrix product, with Lowe's
     ratio test (d1 < ratio d2) and, if `mutual`, the cross check (j's nearest neighbour in i is i).
     Returns index arrays (M,), (M,)."""
     if len(d_i) < 2 or len(d_j) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    S = d_i @ d_j.T
-    rows = np.arange(len(d_i))
-    j1 = np.argmax(S, 1)
-    s1 = S[rows, j1].copy()
-    S[rows, j1] = -2.0
-    s2 = S.max(1)
-    S[rows, j1] = s1
+    n_i = len(d_i)
+    j1 = np.empty(n_i, np.int64)
+    s1 = np.empty(n_i, np.float32)
+    s2 = np.empty(n_i, np.float32)
+    col_best = np.full(len(d_j), -2.0, np.float32)
+    # row blocks keep the similarity matrix in cache; reductions (max) instead of argmax along axis 0,
+    # which numpy does by strided access (measured 20x slower)
+    for r0 in range(0, n_i, chunk):
+        S = d_i[r0: r0 + chunk] @ d_j.T
+        rows = np.arange(len(S))
+        best = np.argmax(S, 1)
+        top = S[rows, best]
+        np.maximum(col_best, S.max(0), out=col_best)
+        S[rows, best] = -2.0
+        j1[r0: r0 + chunk] = best
+        s1[r0: r0 + chunk] = top
+        s2[r0: r0 + chunk] = S.max(1)
     d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
     d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
     ok = d1 < ratio * d2
     if mutual:
-        ok &= np.argmax(S, 0)[j1] == rows
-    return rows[ok], j1[ok]
+        ok &= s1 >= col_best[j1]  # i is j1's nearest neighbour in image i
+    idx = np.flatnonzero(ok)
+    return idx, j1[ok]
 
 
 def match_all_pairs(corr: Correspondences, ratio: float = 0.8, mutual: bool = True,

@@ -275,10 +275,15 @@ class IncrementalMapper:
         T, _, _ = disambiguate_pose(E[:3], xi[m], xj[m], np.eye(3), np.eye(3))
         return T
 
-    def initialise(self) -> bool:
-        pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "general"), reverse=True)
+    def initialise(self, allowed: set | None = None) -> bool:
+        def ok(ij):
+            return allowed is None or (ij[0] in allowed and ij[1] in allowed)
+
+        pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "general" and ok(ij)),
+                       reverse=True)
         if not pairs:
-            pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "planar"), reverse=True)
+            pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "planar" and ok(ij)),
+                           reverse=True)
         best = None
         for n_inl, (i, j) in pairs[: self.cfg["init_candidates"]]:
             pm = self.corr.pairs[(i, j)]
@@ -367,10 +372,44 @@ class IncrementalMapper:
             return img
         return None
 
+    def _reset(self) -> None:
+        n = len(self.corr.keypoints)
+        self.r = Reconstruction(np.full((n, 4, 4), np.nan), np.zeros(n, bool), np.full((self.tracks.n_tracks, 3), np.nan),
+                                np.ones(len(self.tracks.obs_track), bool))
+
     def run(self) -> Reconstruction:
-        if not self.initialise():
+        """Grow a model from the best initial pair; if views stay unregistered, grow further models from
+        initial pairs among those views (up to `max_models`, as COLMAP does when a model gets stuck, e.g. at a
+        weak link of a sparse ring) and keep the model with the most registered views."""
+        best = None
+        seeds_used: set = set()
+        n = len(self.corr.keypoints)
+        for attempt in range(int(self.cfg["max_models"])):
+            allowed = set(range(n)) - seeds_used
+            if best is not None:
+                allowed -= set(np.flatnonzero(best.registered))
+            if len(allowed) < 2:
+                break
+            self._reset()
+            r = self._run_once(allowed)
+            if r is None:
+                break
+            seeds_used |= set(np.flatnonzero(r.registered))
+            self.log(f"model {attempt}: {int(r.registered.sum())} views registered")
+            if best is None or r.registered.sum() > best.registered.sum():
+                best = r
+            if best.registered.all():
+                break
+        if best is None:
             self.log("no initial pair found")
-            return self.r
+            self._reset()
+            best = self.r
+        self.r = best
+        return best
+
+    def _run_once(self, allowed: set) -> Reconstruction | None:
+        if not self.initialise(allowed):
+            return None
         failed: dict = {}
         last_ba = self.r.registered.sum()
         while True:

@@ -8,6 +8,21 @@ Presets:
            E from F with singular values (1, 1, 0), four (R, C) candidates + cheirality, linear +
            nonlinear triangulation, own linear PnP in RANSAC + nonlinear PnP (quaternion), BA by scipy least_squares
            with the visibility pattern as the Jacobian's sparsity.
+
+Where the seeds are vague or wrong (estimator-level notes sit in epipolar.py, triangulation.py, pnp.py,
+bundle.py):
+- Both run bundle adjustment once, after all views are registered (001: "once all five camera poses ...").
+  That only works for 5-6 views with good PnP; here BA runs as the model grows (every view up to
+  `ba_every_until`, then whenever the model grew by `ba_growth`) and at the end, with a robust loss and
+  outlier filtering (reprojection error > `max_reproj_px`, triangulation angle < `min_tri_angle_deg`),
+  none of which the seeds mention.
+- 001 calls the visibility matrix "of diagonal form"; it is block-sparse (each point touches the cameras
+  that see it), which is what the sparse Jacobian / Schur complement exploit.
+- Neither seed says how the initial pair or the next view is chosen (the course data are ordered 1..N):
+  here the initial pair maximises points x min(1, median triangulation angle / target) among the pairs
+  with most inliers, and the next view is the one with the most 2D-3D matches.
+- Neither says how pairwise matches become multi-view tracks: the given matches are linked by identical
+  pixel positions (features.py), SIFT matches by keypoint id, through connected components.
 """
 
 from __future__ import annotations
@@ -51,6 +66,7 @@ _DEFAULT = {
     "ba_every_until": 4,  # ... and after every registration up to this many views
     "ba_max_nfev": 20,
     "final_ba_max_nfev": 60,
+    "max_models": 3,  # when views stay unregistered, grow new models from pairs among them; keep the largest
     "n_log_pairs": 6,
     "blas_threads": 1,  # OpenBLAS threads during the run (small dense problems: 1 is fastest); 0 = unchanged  # pairs whose matches go to the recording (before / after RANSAC)
 }
