@@ -173,3 +173,82 @@ def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, 
         recorder.log_cameras(world_from_cam, scene.K, sizes, upto)
     if epe:
         recorder.log_text("flow EPE (mean over pairs) %.3f px" % float(np.mean([x["epe_mean"] for x in epe])))
+
+
+def _pair_depths(flow: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, i_from_j: np.ndarray, grid_step: int,
+                 max_reproj_px: float) -> tuple[float, float, int]:
+    """Triangulate a flow's grid correspondences with the pair's pose at unit baseline.
+
+    Returns (median z in camera i, median log(z_j / z_i), number of points used); NaN when fewer than 20 points
+    lie in front of both cameras and reproject within max_reproj_px.
+    """
+    import cv2
+
+    from methods.flow import flow_correspondences
+
+    uv_i, uv_j = flow_correspondences(flow, step=grid_step)
+    if len(uv_i) < 20:
+        return float("nan"), float("nan"), 0
+    x_i = cv2.undistortPoints(uv_i.reshape(-1, 1, 2), K_i, None).reshape(-1, 2)
+    x_j = cv2.undistortPoints(uv_j.reshape(-1, 1, 2), K_j, None).reshape(-1, 2)
+    j_from_i = invert_pose(i_from_j)
+    t = j_from_i[:3, 3]
+    if not np.isfinite(t).all() or np.linalg.norm(t) < 1e-12:
+        return float("nan"), float("nan"), 0
+    j_from_i = j_from_i.copy()
+    j_from_i[:3, 3] = t / np.linalg.norm(t)
+    X = cv2.triangulatePoints(np.hstack([np.eye(3), np.zeros((3, 1))]), j_from_i[:3, :], x_i.T, x_j.T)
+    X = (X[:3] / X[3]).T
+    Xj = X @ j_from_i[:3, :3].T + j_from_i[:3, 3]
+    z_i, z_j = X[:, 2], Xj[:, 2]
+    f = 0.5 * (K_i[0, 0] + K_j[0, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.maximum(np.linalg.norm(X[:, :2] / z_i[:, None] - x_i, axis=1),
+                         np.linalg.norm(Xj[:, :2] / z_j[:, None] - x_j, axis=1)) * f
+        ok = np.isfinite(err) & (z_i > 0) & (z_j > 0) & (err < max_reproj_px)
+    if ok.sum() < 20:
+        return float("nan"), float("nan"), int(ok.sum())
+    return float(np.median(z_i[ok])), float(np.median(np.log(z_j[ok] / z_i[ok]))), int(ok.sum())
+
+
+def depth_consistent_scale(pairs, flows, i_from_j: np.ndarray, K: np.ndarray, grid_step: int = 8,
+                           max_reproj_px: float = 2.0) -> tuple[np.ndarray, dict]:
+    """Give up-to-scale relative translations one consistent scale along the sequence ("scale from the chain").
+
+    For each pair (i, j) the flow's correspondences are triangulated with the pair's rotation and translation
+    direction at unit baseline: a_ij = median depth in camera i [baselines] and r_ij = median log(z_j / z_i) of the
+    same points. With D_k the (unknown) median scene depth of view k, the baseline is |t_ij| = D_i / a_ij and
+    log D_j - log D_i = r_ij; the log D are solved by least squares over all pairs with log D_0 = 0 (so the unit is
+    the median depth of view 0), the classic monocular-VO scale propagation. Views that no pair reaches keep D = 1.
+    pairs: E (i, j); flows: E (H, W, 2); i_from_j (E, 4, 4); K (N, 3, 3). Returns (rescaled i_from_j, stats).
+    Pairs whose triangulation fails keep their given translation.
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    rel = np.array(i_from_j, dtype=np.float64, copy=True)
+    n = int(np.max(pairs)) + 1 if len(pairs) else 0
+    a = np.full(len(pairs), np.nan)
+    r = np.full(len(pairs), np.nan)
+    for e, ((i, j), flow) in enumerate(zip(pairs, flows)):
+        if np.isfinite(rel[e]).all():
+            a[e], r[e], _ = _pair_depths(flow, K[i], K[j], rel[e], grid_step, max_reproj_px)
+    good = np.isfinite(a) & np.isfinite(r) & (a > 0)
+    log_d = np.zeros(n)
+    if good.any() and n > 1:
+        rows, cols, vals, rhs = [], [], [], []
+        for q, e in enumerate(np.flatnonzero(good)):
+            i, j = pairs[e]
+            for node, sign in ((j, 1.0), (i, -1.0)):
+                if node != 0:
+                    rows.append(q), cols.append(node - 1), vals.append(sign)
+            rhs.append(r[e])
+        A = sp.csr_matrix((vals, (rows, cols)), shape=(len(rhs), n - 1))
+        # a tiny ridge keeps unreached views at log D = 0 instead of making the system singular
+        sol = spla.spsolve((A.T @ A + 1e-6 * sp.identity(n - 1)).tocsc(), A.T @ np.array(rhs))
+        log_d[1:] = np.asarray(sol)
+    for e in np.flatnonzero(good):
+        i = pairs[e][0]
+        t = rel[e, :3, 3]
+        rel[e, :3, 3] = t / np.linalg.norm(t) * np.exp(log_d[i]) / a[e]
+    return rel, {"scale_pairs_triangulated": int(good.sum()), "scale_depth_range": float(np.exp(np.ptp(log_d)))}

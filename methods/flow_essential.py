@@ -7,7 +7,11 @@ translation. We return i_from_j.
 
 Scale (`scale`): an essential matrix fixes the translation only up to scale, so each pair's translation gets a length
 by one of:
-  "depth" (default): the inlier correspondences are triangulated with the unit baseline and the translation is
+  "chain" (default): scale from the chain (methods.flow_chain.depth_consistent_scale): each pair is triangulated at
+           unit baseline, and the per-view median depths are linked across pairs (log-depth ratios of the same
+           points, least squares over all pairs), so all steps share one unit, the median depth of view 0. This is
+           monocular-VO scale propagation; it drifts slowly, and is not metric.
+  "depth": the inlier correspondences are triangulated with the unit baseline and the translation is
            divided by the median depth of those points in camera i, so |t| is in units of the median scene depth
            seen by camera i (the unit transnet predicts in). The chain then has a consistent scale as long as the
            median depth changes slowly along the sequence (true for forward-facing, orbit and walk trajectories);
@@ -25,7 +29,7 @@ from harness.errors import HarnessError
 from harness.geometry import hat, make_pose
 from harness.method import MethodResult, StageTimer
 from methods.flow import flow_correspondences
-from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain
+from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
 
 _ROBUST = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
 
@@ -41,13 +45,14 @@ def relative_pose_from_flow(
     confidence: float = 0.999,
     min_inliers: int = 30,
     scale: str = "depth",
-) -> tuple[np.ndarray, int, np.ndarray]:
+) -> tuple[np.ndarray, int, np.ndarray, float]:
     """Relative pose i_from_j (4, 4) of a pair from its flow i -> j (H, W, 2), or NaN (4, 4) on failure.
 
-    Returns (i_from_j, n_inliers, inlier correspondences (M, 4) as [u_i, v_i, u_j, v_j]). Deterministic after
+    Returns (i_from_j, n_inliers, inlier correspondences (M, 4) as [u_i, v_i, u_j, v_j], support: the fraction of
+    all sampled correspondences within 4 x threshold_px of their epipolar lines). Deterministic after
     cv2.setRNGSeed. Translation length per `scale` (see module docstring).
     """
-    fail = np.full((4, 4), np.nan), 0, np.zeros((0, 4))
+    fail = np.full((4, 4), np.nan), 0, np.zeros((0, 4)), 0.0
     uv_i, uv_j = flow_correspondences(flow, step=grid_step)
     if len(uv_i) < max(8, min_inliers):
         return fail
@@ -67,26 +72,30 @@ def relative_pose_from_flow(
     good = np.flatnonzero(inl)[mask_pose.ravel() > 0]
     t = t.ravel() / max(np.linalg.norm(t), 1e-12)
     j_from_i = make_pose(R, t)
+    # Support of the fitted pose over ALL sampled correspondences, within a loose band (4x the RANSAC threshold):
+    # accurate flow puts ~90 % there; a flow that locked onto wrong matches (periodic texture, motion too large
+    # for DIS) leaves a minority. The RANSAC inlier ratio itself is a worse signal: at a 1 px threshold it is
+    # low for good small-baseline pairs too.
+    E_fit = hat(t) @ R
+    xh_i = np.column_stack([x_i, np.ones(len(x_i))])
+    xh_j = np.column_stack([x_j, np.ones(len(x_j))])
+    line = xh_i @ E_fit.T
+    dist_px = np.abs(np.sum(xh_j * line, 1)) / np.maximum(np.hypot(line[:, 0], line[:, 1]), 1e-12) * f
+    band = dist_px < 4.0 * threshold_px
+    support = float(band.mean())
     if scale == "depth":
-        P_i = np.hstack([np.eye(3), np.zeros((3, 1))])
-        P_j = j_from_i[:3, :]
         # The depth unit must be the median depth of the whole view, not of the RANSAC inliers: with small
         # baselines the inlier set is biased towards whichever depth layer fits best, which made the step
-        # lengths wander by 2-3x. So every grid correspondence within a loose epipolar band is triangulated.
-        E_fit = hat(j_from_i[:3, 3]) @ R
-        xh_i = np.column_stack([x_i, np.ones(len(x_i))])
-        xh_j = np.column_stack([x_j, np.ones(len(x_j))])
-        line = xh_i @ E_fit.T
-        dist_px = np.abs(np.sum(xh_j * line, 1)) / np.maximum(np.hypot(line[:, 0], line[:, 1]), 1e-12) * f
-        band = dist_px < 4.0 * threshold_px
-        X = cv2.triangulatePoints(P_i, P_j, x_i[band].T, x_j[band].T)
+        # lengths wander by 2-3x. So every grid correspondence within the band is triangulated.
+        P_i = np.hstack([np.eye(3), np.zeros((3, 1))])
+        X = cv2.triangulatePoints(P_i, j_from_i[:3, :], x_i[band].T, x_j[band].T)
         z = X[2] / X[3]
         z = z[np.isfinite(z) & (z > 0)]
         if len(z) < min_inliers // 2:
             return fail
         j_from_i[:3, 3] /= float(np.median(z))
     i_from_j = np.linalg.inv(j_from_i)
-    return i_from_j, int(len(good)), np.column_stack([uv_i[good], uv_j[good]])
+    return i_from_j, int(len(good)), np.column_stack([uv_i[good], uv_j[good]]), support
 
 
 class FlowEssential:
@@ -95,15 +104,19 @@ class FlowEssential:
     presets = {
         "default": {
             **CHAIN_DEFAULTS,
+            # graph window 2: beyond that DIS fails on most pairs of the synthetic orbit (>= 18 degrees apart)
+            "window": 2,
             "grid_step": 6,  # correspondence grid spacing [px of the image]
             "threshold_px": 1.0,  # RANSAC inlier threshold on the epipolar error [px]
             "robust": "magsac",  # "ransac" | "magsac" (cv2.USAC_MAGSAC)
             "confidence": 0.999,
             "min_inliers": 30,
-            "scale": "depth",  # "depth" | "unit": how a pair's up-to-scale translation gets a length
+            "min_support": 0.7,  # a pair fails if fewer of its flow correspondences fit its pose (see `support`)
+            "scale": "chain",  # "chain" | "depth" | "unit": how a pair's up-to-scale translation gets a length
             "log_matches": False,  # also log each pair's inlier correspondences (a subsample) as matches
         },
-        "graph": {**CHAIN_DEFAULTS, "chain": "graph"},
+        "graph": {"chain": "graph"},
+        "test": {"chain": "graph", "flow_max_side": 128, "flow_epe": False},  # reduced run for tests
     }
 
     def __init__(self, config: dict, device: str, seed: int) -> None:
@@ -112,8 +125,8 @@ class FlowEssential:
         self.seed = seed
         if self.config["robust"] not in _ROBUST:
             raise HarnessError(f"robust: '{self.config['robust']}' is not one of {', '.join(_ROBUST)}")
-        if self.config["scale"] not in ("depth", "unit"):
-            raise HarnessError(f"scale: '{self.config['scale']}' is not one of depth, unit")
+        if self.config["scale"] not in ("chain", "depth", "unit"):
+            raise HarnessError(f"scale: '{self.config['scale']}' is not one of chain, depth, unit")
 
     def run(self, scene, recorder) -> MethodResult:
         cfg = self.config
@@ -125,18 +138,29 @@ class FlowEssential:
             weights = np.zeros(len(pairs))
             n_inl = []
             for e, ((i, j), flow) in enumerate(zip(pairs, flows)):
-                rel[e], n, matches = relative_pose_from_flow(
+                rel[e], n, matches, ratio = relative_pose_from_flow(
                     flow, scene.K[i], scene.K[j], grid_step=int(cfg["grid_step"]),
                     threshold_px=float(cfg["threshold_px"]), robust=cfg["robust"],
-                    confidence=float(cfg["confidence"]), min_inliers=int(cfg["min_inliers"]), scale=cfg["scale"])
-                weights[e] = n
+                    confidence=float(cfg["confidence"]), min_inliers=int(cfg["min_inliers"]),
+                    scale="unit" if cfg["scale"] == "chain" else cfg["scale"])
+                # Periodic texture (the synthetic walk's pillars) can make every flow algorithm lock onto a wrong
+                # but self-consistent match; such pairs keep only a minority of epipolar inliers.
+                # (graph only, and never for consecutive pairs: they keep the graph connected like the chain, with
+                # a low weight instead; the sequential chain has no other edge to fall back on)
+                if cfg["chain"] == "graph" and j - i > 1 and ratio < float(cfg["min_support"]):
+                    rel[e] = np.nan
+                weights[e] = ratio ** 2
                 n_inl.append(n)
                 if cfg["log_matches"] and n:
                     recorder.set_frame(j)
                     sub = matches[:: max(1, len(matches) // 200)]
                     recorder.log_matches(i, j, scene.images[i], scene.images[j], sub[:, :2], sub[:, 2:], None,
                                          stage="essential_inliers")
-            w = weights / max(weights.max(), 1.0)
-            return PairEstimate(rel, w, {"mean_inliers": float(np.mean(n_inl)) if n_inl else 0.0})
+            w = weights
+            stats = {"mean_inliers": float(np.mean(n_inl)) if n_inl else 0.0}
+            if cfg["scale"] == "chain":
+                rel, scale_stats = depth_consistent_scale(pairs, flows, rel, scene.K)
+                stats.update(scale_stats)
+            return PairEstimate(rel, w, stats)
 
         return run_flow_chain(scene, recorder, cfg, estimate, timer)

@@ -207,6 +207,79 @@ def solve_translations(
     return c
 
 
+def solve_translations_directions(
+    R: np.ndarray,
+    edges: np.ndarray,
+    t_ij: np.ndarray,
+    length_prior_weight: float = 0.02,
+    weights: np.ndarray | None = None,
+    anchor: int = 0,
+    anchor_centre: np.ndarray | None = None,
+    iterations: int = 5,
+) -> np.ndarray:
+    """Camera centres c (N, 3) from rotations and relative translations trusted for their *direction* first.
+
+    Linear least squares over the centres and one length s_e per edge:
+        c_j - c_i - s_e R_i t_ij / |t_ij| = 0            (3 rows per edge, weight w_e)
+        length_prior_weight * (s_e - |t_ij|)^2            (the given length as a weak prior)
+    Where the directions of a window of edges pin the shape (triangles of non-collinear centres), the lengths follow
+    from them and the noisy given lengths barely matter; on (nearly) collinear stretches, where directions cannot
+    fix the spacing, the length prior does. Cauchy IRLS on the direction rows (scale 3x their median residual).
+    The weight is relative: direction residuals are in length units, so 0.02 trusts a direction about 7x more
+    than a length (directions good to ~1 degree, lengths to ~10 %, as for flow-essential).
+    """
+    n = len(R)
+    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+    t_ij = np.asarray(t_ij, np.float64).reshape(-1, 3)
+    w_edge = np.ones(len(edges)) if weights is None else np.asarray(weights, np.float64)
+    anchor_centre = np.zeros(3) if anchor_centre is None else np.asarray(anchor_centre, np.float64)
+    lengths = np.linalg.norm(t_ij, axis=1)
+    ok_rot = np.isfinite(R).all(axis=(1, 2))
+    keep = ok_rot[edges[:, 0]] & ok_rot[edges[:, 1]] & (w_edge > 0) & (lengths > 1e-12)
+    edges, t_ij, w_edge, lengths = edges[keep], t_ij[keep], w_edge[keep], lengths[keep]
+    connected = _connected_from(n, edges, anchor)
+    keep = connected[edges[:, 0]]
+    edges, t_ij, w_edge, lengths = edges[keep], t_ij[keep], w_edge[keep], lengths[keep]
+    c = np.full((n, 3), np.nan)
+    c[anchor] = anchor_centre
+    free = [k for k in range(n) if connected[k] and k != anchor]
+    if not free:
+        return c
+    col = {k: q for q, k in enumerate(free)}
+    m, E = len(free), len(edges)
+    d = np.einsum("eab,eb->ea", R[edges[:, 0]], t_ij / lengths[:, None])
+    rows, cols, vals = [], [], []
+    rhs = np.zeros(3 * E + E)
+    for e, (i, j) in enumerate(edges):
+        for a in range(3):
+            r = 3 * e + a
+            if j in col:
+                rows.append(r), cols.append(3 * col[j] + a), vals.append(1.0)
+            else:
+                rhs[r] -= anchor_centre[a]
+            if i in col:
+                rows.append(r), cols.append(3 * col[i] + a), vals.append(-1.0)
+            else:
+                rhs[r] += anchor_centre[a]
+            rows.append(r), cols.append(3 * m + e), vals.append(-d[e, a])
+        rows.append(3 * E + e), cols.append(3 * m + e), vals.append(1.0)
+        rhs[3 * E + e] = lengths[e]
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(4 * E, 3 * m + E))
+    w = w_edge.copy()
+    x = None
+    for _ in range(max(1, iterations)):
+        row_w = np.concatenate([np.repeat(w, 3), length_prior_weight * w_edge])
+        W = sp.diags(row_w)
+        x = np.asarray(spla.spsolve((A.T @ W @ A).tocsc() + sp.identity(3 * m + E, format="csc") * 1e-12,
+                                    A.T @ (W @ rhs)))
+        res = np.linalg.norm((A @ x - rhs)[: 3 * E].reshape(E, 3), axis=1)
+        w = w_edge * _cauchy_weights(res, max(3.0 * float(np.median(res)), 1e-9))
+    xc = x[: 3 * m].reshape(m, 3)
+    for k, q in col.items():
+        c[k] = xc[q]
+    return c
+
+
 def pose_graph(
     n: int,
     edges: np.ndarray,
@@ -215,18 +288,25 @@ def pose_graph(
     anchor: int = 0,
     anchor_world_from_cam: np.ndarray | None = None,
     robust_rot_deg: float = 5.0,
+    length_prior_weight: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """world_from_cam (N, 4, 4) and registered (N,) bool from relative poses i_from_j (E, 4, 4) on edges (E, 2).
 
     Rotation averaging first (`average_rotations`), then centres (`solve_translations`); the anchor keeps
     `anchor_world_from_cam` (default identity). Unconnected cameras are NaN and not registered.
+    length_prior_weight: None trusts the relative translations as vectors (`solve_translations`); a number trusts
+    their directions and uses their lengths as a prior of that weight (`solve_translations_directions`).
     """
     edges = np.asarray(edges, dtype=int).reshape(-1, 2)
     i_from_j = np.asarray(i_from_j, np.float64).reshape(-1, 4, 4)
     anchor_pose = np.eye(4) if anchor_world_from_cam is None else np.asarray(anchor_world_from_cam, np.float64)
     R, connected = average_rotations(n, edges, i_from_j[:, :3, :3], weights, anchor, anchor_pose[:3, :3],
                                      robust_scale_rad=np.deg2rad(robust_rot_deg))
-    c = solve_translations(R, edges, i_from_j[:, :3, 3], weights, anchor, anchor_pose[:3, 3])
+    if length_prior_weight is None:
+        c = solve_translations(R, edges, i_from_j[:, :3, 3], weights, anchor, anchor_pose[:3, 3])
+    else:
+        c = solve_translations_directions(R, edges, i_from_j[:, :3, 3], length_prior_weight, weights, anchor,
+                                          anchor_pose[:3, 3])
     registered = connected & np.isfinite(c).all(1)
     out = np.full((n, 4, 4), np.nan)
     out[registered] = make_pose(R[registered], c[registered])

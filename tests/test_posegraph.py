@@ -96,3 +96,23 @@ def test_graph_beats_chain_on_known_noise():
 
         ratios.append(centre_rmse(graph) / centre_rmse(chain))
     assert np.mean(ratios) < 0.5, ratios
+
+
+def test_translations_from_directions_fix_lengths_on_a_non_collinear_window():
+    """Directions exact, lengths 30 % wrong: with a weak length prior the directions of a window fix the shape
+    (up to the global scale, which only the lengths give)."""
+    from methods.posegraph import solve_translations_directions
+
+    rng = np.random.default_rng(5)
+    T = _trajectory(12, rng)
+    edges = window_edges(12, 3)
+    rel = _relative(T, edges)
+    t_bad = rel[:, :3, 3] * rng.uniform(0.7, 1.3, (len(edges), 1))
+    c_dir = solve_translations_directions(T[:, :3, :3], edges, t_bad, 1e-3, anchor=0, anchor_centre=T[0, :3, 3])
+    c_vec = solve_translations(T[:, :3, :3], edges, t_bad, anchor=0, anchor_centre=T[0, :3, 3])
+    err_dir = np.linalg.norm(c_dir - T[:, :3, 3], axis=1).max()
+    err_vec = np.linalg.norm(c_vec - T[:, :3, 3], axis=1).max()
+    assert err_dir < 0.6 * err_vec, (err_dir, err_vec)  # the global scale still rests on the noisy lengths
+    exact = solve_translations_directions(T[:, :3, :3], edges, rel[:, :3, 3], 0.02, anchor=0,
+                                          anchor_centre=T[0, :3, 3])
+    assert np.allclose(exact, T[:, :3, 3], atol=1e-6)

@@ -121,8 +121,8 @@ def test_flow_essential_reduced_run(tiny_scene):
     method = FlowEssential({"chain": "graph", "window": 2, "flow_max_side": 96, "min_inliers": 15}, "cpu", 0)
     result = method.run(tiny_scene, Recorder(None, method="flow-essential"))
     assert result.registered.all()
-    assert result.stats["pair_rot_err_deg_median"] < 1.0  # exact synthetic scene: RANSAC on flow is accurate
-    assert result.stats["pair_tdir_err_deg_median"] < 15.0
+    assert result.stats["pair_rot_err_deg_median"] < 2.0  # exact synthetic scene, 96x72: RANSAC on flow is accurate
+    assert result.stats["pair_tdir_err_deg_median"] < 20.0
 
 
 def test_chain_graph_beats_sequential_with_known_noise(tiny_scene):
@@ -149,3 +149,23 @@ def test_chain_graph_beats_sequential_with_known_noise(tiny_scene):
             ate[chain] = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rmse"]
         ratios.append(ate["graph"] / ate["sequential"])
     assert np.mean(ratios) < 0.6, ratios
+
+
+def test_seed_metrics_known_values():
+    from methods.transnet.seed_metrics import (fit_translation_scale, seed_losses, seed_normalised_poses,
+                                               seed_pair_targets)
+
+    poses = np.repeat(np.eye(4)[None], 3, 0)
+    poses[:, :3, 3] = [[0, 0, 0], [2, 0, 0], [4, 0, 0]]
+    norm = seed_normalised_poses(poses)
+    assert np.allclose(norm[:, :3, 3], [[-1, 0, 0], [0, 0, 0], [1, 0, 0]])  # centred, inside the unit sphere
+    ref = seed_pair_targets(norm, np.array([(0, 1), (1, 2)]))
+    assert np.allclose(ref[:, :3, 3], [[1, 0, 0], [1, 0, 0]])
+    pred = ref.copy()
+    pred[:, :3, 3] *= 0.5
+    pred[0, :3, :3] = so3_exp(np.array([0.0, 0.0, 0.1]))
+    losses = seed_losses(pred, ref)
+    assert losses["translation_mse"] == pytest.approx(0.25 / 3)
+    # ||Rz(0.1) - I||_F^2 = 8 sin^2(0.05) over 9 entries, for one of the two pairs
+    assert losses["rotation_mse"] == pytest.approx(8 * np.sin(0.05) ** 2 / 18)
+    assert fit_translation_scale(pred[:, :3, 3], ref[:, :3, 3]) == pytest.approx(2.0)

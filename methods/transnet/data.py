@@ -85,12 +85,24 @@ def scene_pairs(n_views: int, max_gap: int, both_directions: bool = True) -> lis
     return out + [(j, i) for i, j in out] if both_directions else out
 
 
-def pairs_from_scene(scene, pairs, work_wh, flow_cfg, depth_unit: str = "depth", scene_id: int = 0) -> dict:
-    """Flows (working res), K_work and targets of `pairs` in a scene. depth_unit "depth" (scene.depth) or "flow"."""
+def pairs_from_scene(scene, pairs, work_wh, flow_cfg, depth_unit: str = "depth", scene_id: int = 0,
+                     max_flow_epe_px: float = 0.0) -> dict:
+    """Flows (working res), K_work and targets of `pairs` in a scene. depth_unit "depth" (scene.depth) or "flow".
+
+    max_flow_epe_px > 0 (scenes with depth only): pairs whose flow has a median end-point error above it against
+    the ground-truth flow are left out (flow that locked onto periodic texture teaches nothing but noise).
+    """
     flows, Ks, targets = [], [], []
     for i, j in pairs:
         h, w = scene.images[i].shape[:2]
         flow = dense_flow(scene.images[i], scene.images[j], flow_cfg)
+        if max_flow_epe_px > 0 and scene.depth is not None:
+            from datasets.synthetic import gt_flow
+            from methods.flow import endpoint_error
+
+            gt, valid = gt_flow(scene, i, j)
+            if not endpoint_error(flow, gt, valid)["epe_median"] <= max_flow_epe_px:
+                continue
         rel = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j]
         if depth_unit == "depth":
             rel = median_depth_label(scene.world_from_cam[i], scene.world_from_cam[j], scene.depth[i])
@@ -99,23 +111,30 @@ def pairs_from_scene(scene, pairs, work_wh, flow_cfg, depth_unit: str = "depth",
         flows.append(resize_flow(flow, work_wh))
         Ks.append(work_intrinsics(scene.K[i], (w, h), work_wh))
         targets.append(rel)
+    if not flows:
+        return {"flows": np.zeros((0, work_wh[1], work_wh[0], 2), np.float32), "K": np.zeros((0, 3, 3)),
+                "targets": np.zeros((0, 4, 4)), "scene_ids": np.zeros(0, int)}
     return {"flows": np.stack(flows), "K": np.stack(Ks), "targets": np.stack(targets),
-            "scene_ids": np.full(len(pairs), scene_id)}
+            "scene_ids": np.full(len(flows), scene_id)}
 
 
-def build_pool(specs: list[dict], work_wh, flow_cfg, max_gap: int, load_scene, progress=None) -> PairPool:
-    """Render every scene spec (dataset name + loader options) and collect its pairs (both directions, gap <= max_gap)."""
+def build_pool(specs: list[dict], work_wh, flow_cfg, max_gap: int, load_scene, progress=None,
+               gap_by_dataset: dict | None = None, max_flow_epe_px: float = 0.0) -> PairPool:
+    """Render every scene spec (dataset name + loader options) and collect its pairs (both directions, gap <= max_gap,
+    or gap_by_dataset[dataset]); see `pairs_from_scene` for max_flow_epe_px."""
     parts, prov = [], []
     for sid, spec in enumerate(specs):
         scene = load_scene(spec["dataset"], options=spec.get("options", {}))
         unit = "depth" if scene.depth is not None else "flow"
-        parts.append(pairs_from_scene(scene, scene_pairs(scene.n_images, max_gap), work_wh, flow_cfg, unit, sid))
+        gap = (gap_by_dataset or {}).get(spec["dataset"], max_gap)
+        parts.append(pairs_from_scene(scene, scene_pairs(scene.n_images, gap), work_wh, flow_cfg, unit, sid,
+                                      max_flow_epe_px))
         prov.append({**spec, "n_views": scene.n_images, "pose_quality": scene.provenance.pose_quality,
                      "translation_unit": "median depth (" + ("depth maps" if unit == "depth" else
                                                              "triangulated from flow with the reference pose") + ")"})
         if progress is not None:
             progress(sid + 1, len(specs))
-    keep = [p for p in parts if np.isfinite(p["targets"]).all(axis=(1, 2)).any()]
+    keep = [p for p in parts if len(p["targets"]) and np.isfinite(p["targets"]).all(axis=(1, 2)).any()]
     cat = {k: np.concatenate([p[k] for p in keep]) for k in keep[0]}
     ok = np.isfinite(cat["targets"]).reshape(len(cat["targets"]), -1).all(1)
     return PairPool(cat["flows"][ok], cat["K"][ok], cat["targets"][ok], cat["scene_ids"][ok], prov)

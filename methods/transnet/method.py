@@ -10,6 +10,8 @@ Scale (`scale`), honestly: flow alone cannot tell metric scale.
   "first_pair": one global factor so that the first consecutive step has the length of the reference one (needs
          the reference poses of images 0 and 1, i.e. two known poses, not one).
   "unit": every relative translation is scaled to length 1 (what a direction-only model gives).
+  "chain": the network's rotation and translation direction, with lengths from triangulating the flow and linking
+         the views' depths (methods.flow_chain.depth_consistent_scale), as flow-essential does.
 The first camera is anchored at its reference pose (`anchor=reference`, the seed's "one known pose") or the identity.
 """
 
@@ -23,7 +25,7 @@ from harness.errors import HarnessError
 from harness.geometry import make_pose, project_rotation
 from harness.method import MethodResult, StageTimer
 from methods.flow import resize_flow
-from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain
+from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "default.pt"
 
@@ -66,15 +68,16 @@ class TransNet:
             "checkpoint": "",  # path to a transnet.pt from `harness train transnet`; "" = the shipped default.pt
             "scale": "net",  # "net" | "first_pair" | "unit" (see the module docstring)
         },
-        "graph": {**CHAIN_DEFAULTS, "chain": "graph", "checkpoint": "", "scale": "net"},
+        "graph": {"chain": "graph"},
+        "test": {"chain": "graph", "flow_max_side": 128, "flow_epe": False},  # reduced run for tests
     }
 
     def __init__(self, config: dict, device: str, seed: int) -> None:
         self.config = {**self.presets["default"], **config}
         self.device = device
         self.seed = seed
-        if self.config["scale"] not in ("net", "first_pair", "unit"):
-            raise HarnessError(f"scale: '{self.config['scale']}' is not one of net, first_pair, unit")
+        if self.config["scale"] not in ("net", "first_pair", "unit", "chain"):
+            raise HarnessError(f"scale: '{self.config['scale']}' is not one of net, first_pair, unit, chain")
         path = Path(self.config["checkpoint"]) if self.config["checkpoint"] else DEFAULT_CHECKPOINT
         if not path.is_file():
             raise HarnessError(f"{path}: transnet checkpoint not found (train one: harness train transnet)")
@@ -111,7 +114,10 @@ class TransNet:
                 first = next(e for e, (i, j) in enumerate(pairs) if (i, j) == (0, 1))
                 ref_len = np.linalg.norm(scene.world_from_cam[1, :3, 3] - scene.world_from_cam[0, :3, 3])
                 rel[:, :3, 3] *= ref_len / max(float(norms[first, 0]), 1e-12)
-            return PairEstimate(rel, np.ones(len(pairs)), {})
+            stats = {}
+            if scale_mode == "chain":
+                rel, stats = depth_consistent_scale(pairs, flows, rel, scene.K)
+            return PairEstimate(rel, np.ones(len(pairs)), stats)
 
         result = run_flow_chain(scene, recorder, cfg, estimate, timer)
         result.stats["net_ms_per_pair"] = per_pair.get("ms", float("nan"))

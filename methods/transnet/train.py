@@ -12,6 +12,7 @@ Loss (seed: "MSE loss between the true value and the estimated value" on [R, t])
   trans_loss "mse":    mean over 3 of (t_pred - t / t_scale)^2 (t in median-depth units of camera i);
   trans_loss "direction": |t_pred / |t_pred| - t / |t||^2 on pairs with non-zero translation (up to scale; the run
                        then takes the scale from the known first pair or gives unit steps, see method.py).
+  trans_loss "mse+direction" (default): mse + dir_weight x direction.
 The seed weights R and t equally (rot_weight 1); 9 rotation entries that barely leave the identity then contribute
 little, so the presets weight rotation up.
 """
@@ -35,7 +36,8 @@ TRAIN_DEFAULTS: dict = {
     "t_scale": 0.4,  # network translation output 1.0 = 0.4 x median depth of camera i
     "rot_weight": 30.0,
     "rot_loss": "mse",  # "mse" (with rot_repr matrix) | "geodesic" (with rot_repr 6d)
-    "trans_loss": "mse",  # "mse" | "direction"
+    "trans_loss": "mse+direction",  # "mse" (seed) | "direction" (up to scale) | "mse+direction"
+    "dir_weight": 0.2,  # weight of the direction term in "mse+direction"
     "train_scenes": 24,  # synthetic scenes per trajectory kind listed in `trajectories`, seeds 10000 + k
     "val_scenes": 2,  # held-out synthetic scenes per kind, seeds 90000 + k
     "trajectories": "forward,walk,orbit",
@@ -44,19 +46,22 @@ TRAIN_DEFAULTS: dict = {
     "scene_height": 120,
     "scene_supersample": 1,
     "max_gap": 3,  # pairs (i, j) with |i - j| <= max_gap, both directions
+    "orbit_max_gap": 1,  # orbit views are ~9 degrees apart; DIS fails on most pairs further apart
+    "max_flow_epe_px": 1.0,  # drop training pairs whose flow median EPE vs ground truth exceeds this (0: keep all)
     "real_train": "",  # comma-separated real dataset names added to training (e.g. other LLFF scenes)
     "real_val": "fern",  # comma-separated real dataset names for validation (skipped if not found)
-    "steps": 3000,
+    "steps": 2000,
     "batch": 32,
     "lr": 2e-3,
     "weight_decay": 1e-4,
     "val_every": 250,
     "threads": 0,  # torch CPU threads (0: leave torch's default)
 }
+TRAIN_DEFAULTS["width"] = 12
 
 TRAIN_PRESETS: dict[str, dict] = {
     # about 15-20 min on 2 (shared) CPU cores: ~4 min rendering 72+6 small scenes, the rest training
-    "cpu": {**TRAIN_DEFAULTS},
+    "cpu": {**TRAIN_DEFAULTS, "threads": 1},
     "gpu": {**TRAIN_DEFAULTS, "train_scenes": 80, "scene_width": 256, "scene_height": 192, "steps": 20000,
             "batch": 128, "val_every": 1000, "width": 24},
     # tests: seconds
@@ -97,17 +102,22 @@ def compute_loss(out: dict, targets, cfg: dict):
         rot = (geodesic_angle(out["R"], R_t) ** 2).mean()
     else:
         rot = ((out["R"] - R_t) ** 2).mean()
-    if cfg["trans_loss"] == "direction":
-        norm = t_t.norm(dim=1)
-        moving = norm > 1e-6
-        if moving.any():
-            d_p = torch.nn.functional.normalize(out["t"][moving], dim=1)
-            d_t = t_t[moving] / norm[moving, None]
-            trans = ((d_p - d_t) ** 2).sum(1).mean()
-        else:
-            trans = out["t"].sum() * 0.0
+    norm = t_t.norm(dim=1)
+    moving = norm > 1e-6
+    if moving.any():
+        d_p = torch.nn.functional.normalize(out["t"][moving], dim=1)
+        direction = ((d_p - t_t[moving] / norm[moving, None]) ** 2).sum(1).mean()
     else:
-        trans = ((out["t"] - t_t) ** 2).mean()
+        direction = out["t"].sum() * 0.0
+    mse = ((out["t"] - t_t) ** 2).mean()
+    if cfg["trans_loss"] == "direction":
+        trans = direction
+    elif cfg["trans_loss"] == "mse+direction":
+        # the MSE alone is dominated by the long steps (walk, orbit); forward-facing steps are ~0.1 of t_scale and
+        # their direction was left unlearnt (70 degrees median error) without this term
+        trans = mse + float(cfg["dir_weight"]) * direction
+    else:
+        trans = mse
     total = float(cfg["rot_weight"]) * rot + trans
     return total, {"rot": float(rot.detach()), "trans": float(trans.detach())}
 
@@ -172,8 +182,12 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
         return lambda k, n: recorder.log_text(f"{tag}: rendered and flowed {k}/{n} scenes")
 
     train_specs = scene_specs(cfg, "train") + _real_specs(cfg["real_train"])
-    pool = build_pool(train_specs, work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("train"))
-    val_pool = build_pool(scene_specs(cfg, "val"), work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("val"))
+    gaps = {"synthetic-orbit": int(cfg["orbit_max_gap"])}
+    epe = float(cfg["max_flow_epe_px"])
+    pool = build_pool(train_specs, work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("train"), gaps, epe)
+    # validation keeps every pair (no EPE filter): it measures what the method meets at run time
+    val_pool = build_pool(scene_specs(cfg, "val"), work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("val"),
+                          gaps)
     real_val = []
     for spec in _real_specs(cfg["real_val"]):
         try:
