@@ -33,9 +33,10 @@ def bench(methods: list[str], datasets: list[str], seeds: list[int], *, preset: 
 
     Every combination is validated (names, options, data present) before any run starts.
     """
-    bench_id = datetime.now(timezone.utc).strftime("bench-%Y%m%d-%H%M%S")
-    bench_dir = Path(out_dir) / bench_id
     recording_id = str(uuid.uuid4())
+    # the id's suffix keeps two benches started in the same second apart
+    bench_id = datetime.now(timezone.utc).strftime("bench-%Y%m%d-%H%M%S-") + recording_id[:6]
+    bench_dir = Path(out_dir) / bench_id
     requests = []
     for dataset in datasets:
         for method in methods:
