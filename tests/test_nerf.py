@@ -217,7 +217,7 @@ def tiny_scene(n: int = 6, size: int = 16) -> Scene:
                  provenance=Provenance("generated", "", "exact"))
 
 
-REDUCED = {"steps": 40, "n_rays": 128, "n_samples": 12, "grid_resolutions": [8, 16], "log_every": 10,
+REDUCED = {"steps": 20, "n_rays": 96, "n_samples": 12, "grid_resolutions": [8, 16], "log_every": 10,
            "render_every": 20, "progress": False, "max_size": 16}
 
 
@@ -273,3 +273,17 @@ def test_bad_init_is_one_line_error(tmp_path):
     cfg["init"] = "no-such-method"
     with pytest.raises(HarnessError, match="init=no-such-method"):
         Barf(cfg, "cpu", 0).run(tiny_scene(), NullRecorder())
+
+
+def test_object_pivot_orbits_about_the_looked_at_point():
+    pose = look_at(np.array([0.0, -4.0, 1.0]), np.zeros(3))
+    depth = np.linalg.norm([0.0, -4.0, 1.0])
+    corr = PoseCorrections(pose[None], np.zeros(1, bool), np.array([depth]))
+    with torch.no_grad():
+        corr.xi[0, 3:] = torch.tensor([0.0, 0.2, 0.0])  # rotate about the camera's y axis
+    moved = corr.all()[0].detach().double().numpy()
+    # the origin stays on the optical axis at the same depth; the centre moved on a sphere
+    p_cam = invert_pose(moved) @ np.array([0.0, 0.0, 0.0, 1.0])
+    assert np.allclose(p_cam[:3], [0.0, 0.0, depth], atol=1e-5)
+    assert np.linalg.norm(moved[:3, 3]) == pytest.approx(depth, abs=1e-5)
+    assert not np.allclose(moved[:3, 3], pose[:3, 3], atol=1e-2)

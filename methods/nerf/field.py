@@ -73,6 +73,22 @@ class GridField(torch.nn.Module):
         return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
 
 
+def smooth_position_gradient(x: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Identity on x (P, 3) in [-1, 1] (align_corners grid of `resolution` cells), but the gradient reaching x
+    is scaled by 6 f (1 - f), f the fractional position inside the cell.
+
+    Linear interpolation's gradient w.r.t. the position is constant inside a cell and jumps at its faces;
+    these jumps make pose gradients erratic. Scaling by the derivative of smoothstep (which averages to 1
+    over a cell) makes it continuous while the rendered value stays exactly the linear interpolation
+    (the straight-through idea of Heo et al., "Robust camera pose refinement for multi-resolution hash
+    encoding", ICML 2023).
+    """
+    u = (x.detach() + 1.0) * 0.5 * (resolution - 1)
+    frac = u - torch.floor(u)
+    scale = 6.0 * frac * (1.0 - frac)
+    return x * scale + (x * (1.0 - scale)).detach()
+
+
 class TriplaneField(torch.nn.Module):
     """Multi-resolution tri-planes: per level l three feature planes (xy, xz, yz) of resolutions[l]^2 x channels,
     bilinearly sampled and concatenated (P, 3 * channels * L), gated per level by c2f, decoded by a small MLP.
@@ -81,8 +97,9 @@ class TriplaneField(torch.nn.Module):
     """
 
     def __init__(self, resolutions=(32, 64, 128, 256), channels: int = 4, width: int = 64, seed: int = 0,
-                 combine: str = "product"):
+                 combine: str = "product", smooth_grad: bool = True):
         super().__init__()
+        self.smooth_grad = smooth_grad
         gen = torch.Generator().manual_seed(seed)
         self.resolutions = tuple(int(r) for r in resolutions)
         self.n_bands = len(self.resolutions)
@@ -104,12 +121,13 @@ class TriplaneField(torch.nn.Module):
     def features(self, x: torch.Tensor, alpha: float) -> torch.Tensor:
         """Gated features (P, L * 3 * channels) at points x (P, 3) in [-1, 1]^3."""
         w = c2f_weights(alpha, self.n_bands, x.device)
-        coords = torch.stack([x[:, [0, 1]], x[:, [0, 2]], x[:, [1, 2]]])[:, None]  # (3, 1, P, 2)
         feats = []
         for level, planes in enumerate(self.planes):
             if float(w[level]) == 0.0:
                 feats.append(x.new_zeros(x.shape[0], self.d_level))
                 continue
+            xl = smooth_position_gradient(x, self.resolutions[level]) if self.smooth_grad else x
+            coords = torch.stack([xl[:, [0, 1]], xl[:, [0, 2]], xl[:, [1, 2]]])[:, None]  # (3, 1, P, 2)
             f = F.grid_sample(planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
             f = f.view(3, self.channels, -1)
             f = f.prod(0) if self.combine == "product" else f.reshape(3 * self.channels, -1)
@@ -124,7 +142,7 @@ class TriplaneField(torch.nn.Module):
 def make_field(kind: str, config: dict, seed: int) -> torch.nn.Module:
     if kind == "triplane":
         return TriplaneField(tuple(config["grid_resolutions"]), int(config["grid_channels"]), int(config["width"]), seed,
-                             str(config.get("triplane_combine", "product")))
+                             str(config.get("triplane_combine", "product")), bool(config.get("smooth_grad", True)))
     if kind == "grid":
         return GridField(tuple(config["grid_resolutions"]), int(config["grid_channels"]), int(config["width"]), seed)
     if kind == "mlp":

@@ -37,19 +37,25 @@ _BASE = {
     "field": "triplane",       # triplane | grid | mlp
     "grid_resolutions": [32, 64, 128, 256],
     "grid_channels": 4,
+    "triplane_combine": "product",  # product (K-Planes) | concat
+    "smooth_grad": True,       # triplane: continuous position gradient (smoothstep straight-through)
     "width": 64,
     "depth": 4,                # mlp field only
     "n_freqs": 6,              # mlp field only
     "steps": 3000,
     "n_rays": 1024,
     "n_samples": 32,
+    "edge_fraction": 0.5,      # share of rays drawn where the image has gradient (the pose signal), rest uniform
     "lr_field": 0.02,
     "lr_field_end": 0.002,
     "lr_pose": 3e-3,
     "lr_pose_end": 1e-4,
+    "pose_warmup": 0.0,        # fraction of the run before poses start to move
     "c2f_start": 0.0,
     "c2f_end": 0.5,
     "white_background": True,
+    "pose_pivot": "camera",    # camera: corrections rotate about the camera centre; object: about the point it looks at (box space)
+    "fix_first": True,         # hold the first training camera fixed (the gauge)
     "holdout_every": 0,        # > 0: every k-th image is held out for psnr_test (not registered)
     "n_test_views": 8,         # at most this many held-out views are rendered for psnr_test
     "test_pose_steps": 100,    # BARF's test-time pose refinement of held-out views (field frozen)
@@ -193,10 +199,17 @@ class NerfBase:
                 init_norm = norm_from_world @ np.where(np.isfinite(init_poses), init_poses, 0.0)
                 init_norm[:, :3, :3] = np.where(np.isfinite(init_poses[:, :3, :3]), init_poses[:, :3, :3], np.eye(3))
                 fixed = np.zeros(n, bool)
-                fixed[np.flatnonzero(train)[0]] = True
+                if bool(cfg["fix_first"]):
+                    fixed[np.flatnonzero(train)[0]] = True
                 space = self._space(scene, init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], s)
+                pivot = None
+                if cfg["pose_pivot"] == "object" and cfg["space"] == "box":
+                    # depth of the object centre (the normalised origin) along each optical axis
+                    pivot = np.einsum("ni,ni->n", -init_norm[:, :3, 3], init_norm[:, :3, 2]).clip(min=0.0)
+                elif cfg["pose_pivot"] not in ("object", "camera"):
+                    raise HarnessError(f"pose_pivot={cfg['pose_pivot']}: expected object or camera")
                 trainer = NerfTrainer(cfg, images, K, init_norm, train, fixed, space, self.device, self.seed,
-                                      self.refine_poses, self.learn_focal, self.coarse_to_fine)
+                                      self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
             view = int(np.flatnonzero(train)[len(np.flatnonzero(train)) // 2])
             ref_norm = None
             if scene.world_from_cam is not None:
@@ -351,16 +364,25 @@ class NerfBase:
         return {"psnr_test": float(np.mean(psnrs)), "n_test_views": len(idx)}
 
 
+# tiny: sized for a few minutes to ~15 on a 2-core CPU (64 px, 2048 rays x 16 samples in the box, tri-planes
+# 16..128); medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU).
+_TINY = dict(max_size=64, n_rays=2048, n_samples=16, grid_resolutions=[16, 32, 64, 128], steps=3000,
+             lr_pose=1e-2, lr_pose_end=2e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False, num_threads=1)
+_MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
+               lr_pose=5e-3, lr_pose_end=1e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False)
+_PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
+              n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5, c2f_start=0.1,
+              c2f_end=0.5, edge_fraction=0.0)
+
+
 class Barf(NerfBase):
     name = "barf"
     description = "BARF: NeRF with joint se(3) pose refinement and coarse-to-fine encoding (torch)"
     presets = {
-        "default": _preset(),
-        "tiny": _preset(steps=3000),
-        "medium": _preset(steps=20000, max_size=200, n_samples=64, n_rays=2048),
-        "paper": _preset(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400,
-                         n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
-                         c2f_start=0.1, c2f_end=0.5),
+        "default": _preset(**_TINY),
+        "tiny": _preset(**_TINY),
+        "medium": _preset(**_MEDIUM),
+        "paper": _preset(**_PAPER),
     }
 
 

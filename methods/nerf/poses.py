@@ -64,21 +64,35 @@ class PoseCorrections(torch.nn.Module):
     """One learned se(3) correction per image, composed on the right of its initial world_from_cam.
 
     world_from_cam_init: (N, 4, 4); fixed: (N,) bool, images whose correction stays zero (the gauge).
+    pivot_depth: (N,) or None. With a pivot at depth d on the optical axis (P = translation (0, 0, d) in the
+    camera frame) the correction is `init @ P @ se3_exp(xi) @ P^-1`: omega then orbits the camera about the
+    point it looks at (for an object-centric scene, the object) and rho shifts it. The same manifold as d = 0,
+    but the weak direction (orbit: only parallax changes) and the strong one (image shift) fall on separate
+    coordinates, which suits Adam's per-coordinate steps far better than pan/translate mixed together.
     forward(indices (R,)) -> world_from_cam (R, 4, 4) float32, differentiable in the corrections.
     """
 
-    def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray):
+    def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray, pivot_depth: np.ndarray | None = None):
         super().__init__()
+        n = len(world_from_cam_init)
         self.register_buffer("init", torch.as_tensor(np.asarray(world_from_cam_init), dtype=torch.float32))
         self.register_buffer("free", torch.as_tensor(~np.asarray(fixed, bool), dtype=torch.float32)[:, None])
-        self.xi = torch.nn.Parameter(torch.zeros(len(self.init), 6))
+        P = torch.eye(4).repeat(n, 1, 1)
+        if pivot_depth is not None:
+            P[:, 2, 3] = torch.as_tensor(np.asarray(pivot_depth), dtype=torch.float32)
+        P_inv = P.clone()
+        P_inv[:, 2, 3] = -P[:, 2, 3]
+        self.register_buffer("pivot", P)
+        self.register_buffer("pivot_inv", P_inv)
+        self.xi = torch.nn.Parameter(torch.zeros(n, 6))
 
     def all(self) -> torch.Tensor:
         """Current world_from_cam (N, 4, 4)."""
-        return self.init @ se3_exp(self.xi * self.free)
+        return self.init @ self.pivot @ se3_exp(self.xi * self.free) @ self.pivot_inv
 
     def forward(self, indices: torch.Tensor) -> torch.Tensor:
-        return self.init[indices] @ se3_exp(self.xi[indices] * self.free[indices])
+        corr = se3_exp(self.xi[indices] * self.free[indices])
+        return self.init[indices] @ self.pivot[indices] @ corr @ self.pivot_inv[indices]
 
 
 def perturb_poses(world_from_cam: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:

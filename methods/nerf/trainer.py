@@ -49,7 +49,8 @@ class NerfTrainer:
 
     def __init__(self, config: dict, images: np.ndarray, K: np.ndarray, world_from_cam_init: np.ndarray,
                  train: np.ndarray, fixed: np.ndarray, space: Space, device: str, seed: int,
-                 refine_poses: bool, learn_focal: bool, coarse_to_fine: bool):
+                 refine_poses: bool, learn_focal: bool, coarse_to_fine: bool,
+                 pivot_depth: np.ndarray | None = None):
         self.cfg = config
         self.device = torch.device(device)
         self.space = space
@@ -64,14 +65,46 @@ class NerfTrainer:
         self.K = torch.as_tensor(K, dtype=torch.float32, device=self.device)
         self.train_idx = torch.as_tensor(np.flatnonzero(train), device=self.device)
         self.uv = pixel_grid(h, w, self.device)
+        self.edge_cdf = self._edge_cdf(images, train) if float(config.get("edge_fraction", 0.0)) > 0 else None
         self.field = make_field(config["field"], config, seed).to(self.device)
-        self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses)).to(self.device)
+        self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
         self.background = 1.0 if config["white_background"] else None
         self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
         pose_params = [self.poses.xi] + ([self.log_focal] if learn_focal else [])
         self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
         self.it = 0
+
+    def _edge_cdf(self, images: np.ndarray, train: np.ndarray) -> torch.Tensor:
+        """CDF over (training image, pixel) proportional to the blurred image-gradient magnitude.
+
+        The photometric pose gradient lives where the image has structure (edges, texture); on a white
+        background most uniformly drawn rays carry none, so a fraction of rays is drawn from this instead.
+        """
+        import cv2
+
+        weights = np.zeros(images.shape[:3], np.float64)
+        for i in np.flatnonzero(train):
+            grey = images[i].mean(-1).astype(np.float32)
+            gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+            gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+            weights[i] = cv2.GaussianBlur(np.hypot(gx, gy), (5, 5), 1.0) + 1e-3
+        cdf = np.cumsum(weights.reshape(-1))
+        return torch.as_tensor(cdf / cdf[-1], dtype=torch.float64, device=self.device)
+
+    def sample_pixels(self, R: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(image indices (R,), flat pixel indices (R,)): uniform over training images and pixels, with a
+        fraction `edge_fraction` drawn from the image-gradient distribution instead."""
+        n_edge = int(round(R * float(self.cfg.get("edge_fraction", 0.0)))) if self.edge_cdf is not None else 0
+        pick = torch.randint(len(self.train_idx), (R - n_edge,), generator=self.gen, device=self.device)
+        idx = self.train_idx[pick]
+        pix = torch.randint(self.h * self.w, (R - n_edge,), generator=self.gen, device=self.device)
+        if n_edge:
+            u = torch.rand(n_edge, generator=self.gen, device=self.device, dtype=torch.float64)
+            flat = torch.searchsorted(self.edge_cdf, u).clamp_max(len(self.edge_cdf) - 1)
+            idx = torch.cat([idx, flat // (self.h * self.w)])
+            pix = torch.cat([pix, flat % (self.h * self.w)])
+        return idx, pix
 
     # ---------------------------------------------------------------------------------------------
     def alpha(self) -> float:
@@ -126,10 +159,7 @@ class NerfTrainer:
     def step(self) -> float:
         """One iteration on `n_rays` random pixels of random training images. Returns the MSE."""
         self._set_lr()
-        R = int(self.cfg["n_rays"])
-        pick = torch.randint(len(self.train_idx), (R,), generator=self.gen, device=self.device)
-        idx = self.train_idx[pick]
-        pix = torch.randint(self.h * self.w, (R,), generator=self.gen, device=self.device)
+        idx, pix = self.sample_pixels(int(self.cfg["n_rays"]))
         target = self.images[idx, pix]
         out = self.render_rays(self.uv[pix], idx, self.poses(idx), self.intrinsics(idx), True, self.alpha())
         loss = torch.mean((out["rgb"] - target) ** 2)
@@ -138,7 +168,9 @@ class NerfTrainer:
             self.opt_pose.zero_grad(set_to_none=True)
         loss.backward()
         self.opt_field.step()
-        if self.opt_pose is not None:
+        # poses wait until the field holds a rough consensus (pose_warmup: fraction of the run); before
+        # that the gradients of an untrained field only push the cameras around at random
+        if self.opt_pose is not None and self.it >= float(self.cfg.get("pose_warmup", 0.0)) * self.steps:
             self.opt_pose.step()
         self.it += 1
         return float(loss.detach())
