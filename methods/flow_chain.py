@@ -26,7 +26,12 @@ from methods.posegraph import chain_poses, pose_graph, window_edges
 
 CHAIN_DEFAULTS: dict = {
     "chain": "sequential",  # "sequential": the seed's chaining from one pose; "graph": windowed pose graph
-    "window": 3,  # graph: every pair (i, j) with 0 < j - i <= window is an edge
+    "window": 4,  # graph: every pair (i, j) with 0 < j - i <= window is an edge
+    # graph: a non-consecutive pair is dropped when fewer than this fraction of its flow correspondences lie within
+    # 4 px of the epipolar lines of the best rigid motion (an essential-matrix RANSAC fit, methods.flow_essential):
+    # the flow itself failed there (periodic texture, displacement too large for DIS), whatever the estimator says.
+    # Consecutive pairs are always kept, so the graph stays connected like the chain. 0: keep every pair.
+    "min_support": 0.8,
     "anchor": "reference",  # first camera's pose: "reference" (the scene's first reference pose) or "identity"
     "flow_epe": True,  # measure flow end-point error against ground-truth flow where the scene has depth
     **FLOW_DEFAULTS,
@@ -40,6 +45,7 @@ class PairEstimate:
     i_from_j: np.ndarray
     weights: np.ndarray
     stats: dict = field(default_factory=dict)
+    support: np.ndarray | None = None  # (E,) epipolar support of each pair's flow, if the estimator computed it
 
 
 def check_chain_config(config: dict) -> None:
@@ -58,6 +64,13 @@ def check_chain_config(config: dict) -> None:
 def pairs_for(n: int, chain: str, window: int) -> np.ndarray:
     """(E, 2) pairs: consecutive ones for the sequential chain, all within `window` for the graph."""
     return window_edges(n, 1 if chain == "sequential" else window)
+
+
+def flow_support(pairs, flows, K: np.ndarray) -> np.ndarray:
+    """(E,) epipolar support of each pair's flow (see CHAIN_DEFAULTS["min_support"]); 0 where no fit exists."""
+    from methods.flow_essential import relative_pose_from_flow
+
+    return np.array([relative_pose_from_flow(f, K[i], K[j], scale="unit")[3] for (i, j), f in zip(pairs, flows)])
 
 
 def _ground_truth_flow(scene, i: int, j: int):
@@ -101,6 +114,13 @@ def run_flow_chain(
 
     anchor_pose = scene.world_from_cam[0] if (has_ref and config["anchor"] == "reference") else np.eye(4)
     rel = est.i_from_j.copy()
+    n_dropped = 0
+    if config["chain"] == "graph" and float(config["min_support"]) > 0:
+        with timer("edge_check"):
+            support = est.support if est.support is not None else flow_support(pairs, flows, scene.K)
+        drop = (pairs[:, 1] - pairs[:, 0] > 1) & ~(support >= float(config["min_support"]))
+        rel[drop] = np.nan
+        n_dropped = int(drop.sum())
     ok = np.isfinite(rel).reshape(len(rel), -1).all(1)
     with timer("chain"):
         if config["chain"] == "sequential":
@@ -112,7 +132,8 @@ def run_flow_chain(
             world_from_cam, registered = pose_graph(n, pairs[ok], rel[ok], est.weights[ok], anchor=0,
                                                     anchor_world_from_cam=anchor_pose)
 
-    stats: dict = {"n_pairs": int(len(pairs)), "n_pairs_failed": int((~ok).sum()), **est.stats}
+    stats: dict = {"n_pairs": int(len(pairs)), "n_pairs_failed": int((~ok).sum()),
+                   "n_pairs_dropped_support": n_dropped, **est.stats}
     if epe:
         stats["flow_epe_mean_px"] = float(np.mean([e["epe_mean"] for e in epe]))
         stats["flow_epe_median_px"] = float(np.median([e["epe_median"] for e in epe]))
@@ -122,10 +143,13 @@ def run_flow_chain(
         ref_rel = np.stack([invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] for i, j in pairs])
         rot_err = np.full(len(pairs), np.nan)
         tdir_err = np.full(len(pairs), np.nan)
-        rot_err[ok] = np.degrees(rotation_angle_between(rel[ok, :3, :3], ref_rel[ok, :3, :3]))
-        tdir_err[ok] = translation_direction_error_deg(rel[ok, :3, 3], ref_rel[ok, :3, 3])
+        # per-pair errors of what the estimator gave (also on pairs the support check dropped from the graph)
+        raw = est.i_from_j
+        ok_raw = np.isfinite(raw).reshape(len(raw), -1).all(1)
+        rot_err[ok_raw] = np.degrees(rotation_angle_between(raw[ok_raw, :3, :3], ref_rel[ok_raw, :3, :3]))
+        tdir_err[ok_raw] = translation_direction_error_deg(raw[ok_raw, :3, 3], ref_rel[ok_raw, :3, 3])
         consecutive = pairs[:, 1] == pairs[:, 0] + 1
-        for tag, sel in (("", ok), ("_consecutive", ok & consecutive)):
+        for tag, sel in (("", ok_raw), ("_consecutive", ok_raw & consecutive)):
             if sel.any():
                 stats[f"pair_rot_err_deg_mean{tag}"] = float(np.nanmean(rot_err[sel]))
                 stats[f"pair_rot_err_deg_median{tag}"] = float(np.nanmedian(rot_err[sel]))

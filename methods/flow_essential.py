@@ -7,17 +7,18 @@ translation. We return i_from_j.
 
 Scale (`scale`): an essential matrix fixes the translation only up to scale, so each pair's translation gets a length
 by one of:
-  "chain" (default): scale from the chain (methods.flow_chain.depth_consistent_scale): each pair is triangulated at
+  "chain": scale from the chain (methods.flow_chain.depth_consistent_scale): each pair is triangulated at
            unit baseline, and the per-view median depths are linked across pairs (log-depth ratios of the same
            points, least squares over all pairs), so all steps share one unit, the median depth of view 0. This is
            monocular-VO scale propagation; it drifts slowly, and is not metric.
-  "depth": the inlier correspondences are triangulated with the unit baseline and the translation is
-           divided by the median depth of those points in camera i, so |t| is in units of the median scene depth
+  "depth" (default): correspondences within the epipolar band are triangulated at unit baseline and the
+           translation is divided by the median depth of those points in camera i, so |t| is in units of the median scene depth
            seen by camera i (the unit transnet predicts in). The chain then has a consistent scale as long as the
            median depth changes slowly along the sequence (true for forward-facing, orbit and walk trajectories);
            it is not metric, and the run's metrics align with Sim(3) anyway.
   "unit":  every step has length 1 (honest but wrong for uneven spacing; the graph then weights all edges alike).
 Pairs with too few inliers or no valid decomposition fail (NaN); the chain steps over them with the identity.
+In the graph, non-consecutive pairs whose flow has low epipolar support are dropped (CHAIN_DEFAULTS min_support).
 """
 
 from __future__ import annotations
@@ -104,15 +105,12 @@ class FlowEssential:
     presets = {
         "default": {
             **CHAIN_DEFAULTS,
-            # graph window 2: beyond that DIS fails on most pairs of the synthetic orbit (>= 18 degrees apart)
-            "window": 2,
             "grid_step": 6,  # correspondence grid spacing [px of the image]
             "threshold_px": 1.0,  # RANSAC inlier threshold on the epipolar error [px]
             "robust": "magsac",  # "ransac" | "magsac" (cv2.USAC_MAGSAC)
             "confidence": 0.999,
             "min_inliers": 30,
-            "min_support": 0.7,  # a pair fails if fewer of its flow correspondences fit its pose (see `support`)
-            "scale": "chain",  # "chain" | "depth" | "unit": how a pair's up-to-scale translation gets a length
+            "scale": "depth",  # "depth" | "chain" | "unit": how a pair's up-to-scale translation gets a length
             "log_matches": False,  # also log each pair's inlier correspondences (a subsample) as matches
         },
         "graph": {"chain": "graph"},
@@ -136,6 +134,7 @@ class FlowEssential:
         def estimate(pairs, flows) -> PairEstimate:
             rel = np.full((len(pairs), 4, 4), np.nan)
             weights = np.zeros(len(pairs))
+            supports = np.zeros(len(pairs))
             n_inl = []
             for e, ((i, j), flow) in enumerate(zip(pairs, flows)):
                 rel[e], n, matches, ratio = relative_pose_from_flow(
@@ -143,13 +142,8 @@ class FlowEssential:
                     threshold_px=float(cfg["threshold_px"]), robust=cfg["robust"],
                     confidence=float(cfg["confidence"]), min_inliers=int(cfg["min_inliers"]),
                     scale="unit" if cfg["scale"] == "chain" else cfg["scale"])
-                # Periodic texture (the synthetic walk's pillars) can make every flow algorithm lock onto a wrong
-                # but self-consistent match; such pairs keep only a minority of epipolar inliers.
-                # (graph only, and never for consecutive pairs: they keep the graph connected like the chain, with
-                # a low weight instead; the sequential chain has no other edge to fall back on)
-                if cfg["chain"] == "graph" and j - i > 1 and ratio < float(cfg["min_support"]):
-                    rel[e] = np.nan
-                weights[e] = ratio ** 2
+                supports[e] = ratio
+                weights[e] = 1.0  # (support^2 weights were tried: they made the orbit graph worse)
                 n_inl.append(n)
                 if cfg["log_matches"] and n:
                     recorder.set_frame(j)
@@ -161,6 +155,6 @@ class FlowEssential:
             if cfg["scale"] == "chain":
                 rel, scale_stats = depth_consistent_scale(pairs, flows, rel, scene.K)
                 stats.update(scale_stats)
-            return PairEstimate(rel, w, stats)
+            return PairEstimate(rel, w, stats, support=supports)
 
         return run_flow_chain(scene, recorder, cfg, estimate, timer)

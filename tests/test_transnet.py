@@ -144,7 +144,8 @@ def test_chain_graph_beats_sequential_with_known_noise(tiny_scene):
 
         ate = {}
         for chain in ("sequential", "graph"):
-            cfg = {**CHAIN_DEFAULTS, "chain": chain, "window": 4, "flow_epe": False, "flow_max_side": 32}
+            cfg = {**CHAIN_DEFAULTS, "chain": chain, "window": 4, "flow_epe": False, "flow_max_side": 32,
+                   "min_support": 0.0}  # the flows of this 32x24 scene are not what is tested
             res = run_flow_chain(scene, Recorder(None, method="t"), cfg, estimate, StageTimer())
             ate[chain] = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rmse"]
         ratios.append(ate["graph"] / ate["sequential"])

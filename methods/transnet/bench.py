@@ -48,6 +48,7 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
                                  "pair_tdir_deg": res.stats.get("pair_tdir_err_deg_median_consecutive"),
                                  "epe_px": res.stats.get("flow_epe_mean_px"),
                                  "net_ms_per_pair": res.stats.get("net_ms_per_pair"),
+                                 "net_cpu_ms_per_pair": res.stats.get("net_cpu_ms_per_pair"),
                                  "pose_s": res.time_s.get("pose"), "n_pairs": res.stats.get("n_pairs")})
                     print(json.dumps(rows[-1]), flush=True)
     return rows
@@ -55,13 +56,12 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
 
 def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
     from harness.errors import HarnessError
-    from harness.geometry import invert_pose
     from harness.registry import load_scene
     from methods.flow import dense_flow, flow_config
     from methods.flow_essential import relative_pose_from_flow
     from methods.transnet.method import DEFAULT_CHECKPOINT, predict_relative_poses
-    from methods.transnet.seed_metrics import (fit_translation_scale, seed_losses, seed_normalised_poses,
-                                               seed_pair_targets)
+    from methods.transnet.seed_metrics import (fit_translation_scale, nerf_llff_normalised_poses, seed_losses,
+                                               seed_normalised_poses, seed_pair_targets)
     from methods.transnet.train import load_checkpoint
 
     try:
@@ -72,7 +72,9 @@ def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
     model, ckpt = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
     t_scale = float(ckpt["train_config"]["t_scale"])
     n = scene.n_images
-    norm = seed_normalised_poses(scene.world_from_cam)
+    normalisations = {"unit_sphere": seed_normalised_poses(scene.world_from_cam)}
+    if scene.bounds is not None:
+        normalisations["nerf_bd_factor"] = nerf_llff_normalised_poses(scene.world_from_cam, scene.bounds)
     rows = []
     pair_sets = {
         "consecutive": [(i, i + 1) for i in range(n - 1)],
@@ -81,26 +83,27 @@ def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
     fcfg = flow_config({})
     for set_name, pairs in pair_sets.items():
         flows = [dense_flow(scene.images[i], scene.images[j], fcfg) for i, j in pairs]
-        ref = seed_pair_targets(norm, np.array(pairs))
         pred_tn = predict_relative_poses(model, t_scale, flows, [scene.K[i] for i, _ in pairs])
-        pred_fe = np.stack([relative_pose_from_flow(f, scene.K[i], scene.K[j], scale="unit")[0] for f, (i, j) in zip(flows, pairs)])
+        pred_fe = np.stack([relative_pose_from_flow(f, scene.K[i], scene.K[j], scale="depth")[0]
+                            for f, (i, j) in zip(flows, pairs)])
         first = pairs.index((0, 1))
-        cands = {"transnet": pred_tn, "flow-essential": pred_fe}
-        for name, pred in cands.items():
-            ok = np.isfinite(pred).reshape(len(pred), -1).all(1)
-            for scale_name in ("first_pair", "oracle_fit"):
-                p = pred.copy()
-                if scale_name == "first_pair":
-                    s = np.linalg.norm(ref[first, :3, 3]) / max(np.linalg.norm(p[first, :3, 3]), 1e-12)
-                else:
-                    s = fit_translation_scale(p[ok, :3, 3], ref[ok, :3, 3])
-                p[:, :3, 3] *= s
-                p[~ok] = np.eye(4)
-                rows.append({"pairs": set_name, "method": name, "scale": scale_name, **seed_losses(p, ref),
-                             "failed": int((~ok).sum())})
-        zero = np.repeat(np.eye(4)[None], len(pairs), 0)
-        rows.append({"pairs": set_name, "method": "identity+zero", "scale": "-", **seed_losses(zero, ref), "failed": 0})
-        _ = invert_pose  # (kept for readers: targets are i_from_j)
+        for norm_name, norm in normalisations.items():
+            ref = seed_pair_targets(norm, np.array(pairs))
+            for name, pred in {"transnet": pred_tn, "flow-essential": pred_fe}.items():
+                ok = np.isfinite(pred).reshape(len(pred), -1).all(1)
+                for scale_name in ("first_pair", "oracle_fit"):
+                    p = pred.copy()
+                    if scale_name == "first_pair":
+                        s = np.linalg.norm(ref[first, :3, 3]) / max(np.linalg.norm(p[first, :3, 3]), 1e-12)
+                    else:
+                        s = fit_translation_scale(p[ok, :3, 3], ref[ok, :3, 3])
+                    p[:, :3, 3] *= s
+                    p[~ok] = np.eye(4)
+                    rows.append({"pairs": set_name, "norm": norm_name, "method": name, "scale": scale_name,
+                                 **seed_losses(p, ref), "failed": int((~ok).sum())})
+            zero = np.repeat(np.eye(4)[None], len(pairs), 0)
+            rows.append({"pairs": set_name, "norm": norm_name, "method": "identity+zero", "scale": "-",
+                         **seed_losses(zero, ref), "failed": 0})
     rows.append({"pairs": "seed (Form 5-1)", "method": "seed TransformationNet", "scale": "?",
                  "translation_mse": 0.0086, "rotation_mse": 0.0597, "failed": None})
     for r in rows:

@@ -66,7 +66,10 @@ class TransNet:
         "default": {
             **CHAIN_DEFAULTS,
             "checkpoint": "",  # path to a transnet.pt from `harness train transnet`; "" = the shipped default.pt
-            "scale": "net",  # "net" | "first_pair" | "unit" (see the module docstring)
+            "scale": "net",  # "net" | "first_pair" | "unit" | "chain" (see the module docstring)
+            # torch CPU threads during inference (restored afterwards): the net is tiny, and on a loaded machine
+            # two OpenMP threads made it 40x slower (82 vs 1.9 ms per pair) than one
+            "torch_threads": 1,
         },
         "graph": {"chain": "graph"},
         "test": {"chain": "graph", "flow_max_side": 128, "flow_epe": False},  # reduced run for tests
@@ -93,6 +96,9 @@ class TransNet:
         torch.manual_seed(self.seed)
         with timer("load_model"):
             model, ckpt = load_checkpoint(self.checkpoint_path, self.device)
+            # one warm-up forward (allocator, kernel selection) so `net_ms_per_pair` measures the steady state
+            h, w = int(model.config["work_h"]), int(model.config["work_w"])
+            predict_relative_poses(model, 1.0, [np.zeros((h, w, 2), np.float32)], [scene.K[0]], self.device)
         t_scale = float(ckpt["train_config"]["t_scale"])
         direction_only = ckpt["train_config"].get("trans_loss") == "direction"
         per_pair = {}
@@ -100,9 +106,11 @@ class TransNet:
         def estimate(pairs, flows) -> PairEstimate:
             import time
 
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rel = predict_relative_poses(model, t_scale, flows, [scene.K[i] for i, _ in pairs], self.device)
             per_pair["ms"] = 1000.0 * (time.perf_counter() - t0) / max(1, len(pairs))
+            # CPU time of this process (all its threads): less inflated than wall time on a shared machine
+            per_pair["cpu_ms"] = 1000.0 * (time.process_time() - c0) / max(1, len(pairs))
             t = rel[:, :3, 3]
             norms = np.linalg.norm(t, axis=1, keepdims=True)
             scale_mode = "unit" if (direction_only and cfg["scale"] == "net") else cfg["scale"]
@@ -119,7 +127,14 @@ class TransNet:
                 rel, stats = depth_consistent_scale(pairs, flows, rel, scene.K)
             return PairEstimate(rel, np.ones(len(pairs)), stats)
 
-        result = run_flow_chain(scene, recorder, cfg, estimate, timer)
+        threads_before = torch.get_num_threads()
+        if int(cfg["torch_threads"]) > 0 and self.device == "cpu":
+            torch.set_num_threads(int(cfg["torch_threads"]))
+        try:
+            result = run_flow_chain(scene, recorder, cfg, estimate, timer)
+        finally:
+            torch.set_num_threads(threads_before)
         result.stats["net_ms_per_pair"] = per_pair.get("ms", float("nan"))
+        result.stats["net_cpu_ms_per_pair"] = per_pair.get("cpu_ms", float("nan"))
         result.stats["checkpoint"] = str(self.checkpoint_path)
         return result

@@ -36,6 +36,14 @@ def seed_normalised_poses(world_from_cam: np.ndarray) -> np.ndarray:
     return out
 
 
+def nerf_llff_normalised_poses(world_from_cam: np.ndarray, bounds: np.ndarray, bd_factor: float = 0.75) -> np.ndarray:
+    """The other reading of the seed's normalisation: NeRF's LLFF loader scales the scene by 1 / (bd_factor x the
+    smallest near bound) (and recentres; recentring moves no relative pose). bounds: (N, 2) near/far."""
+    out = np.array(world_from_cam, dtype=np.float64, copy=True)
+    out[:, :3, 3] = (out[:, :3, 3] - out[:, :3, 3].mean(0)) / (bd_factor * float(np.min(bounds)))
+    return out
+
+
 def seed_pair_targets(world_from_cam_norm: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """i_from_j (E, 4, 4) of each pair in the normalised frame: R_i^T R_j and R_i^T (c_j - c_i)."""
     return np.stack([invert_pose(world_from_cam_norm[i]) @ world_from_cam_norm[j] for i, j in pairs])
