@@ -57,11 +57,16 @@ def test_sfm_matches_noise_free_is_exact(preset):
 @pytest.mark.parametrize("preset", ["default", "seed"])
 def test_sfm_matches_noise_and_outliers(preset):
     scene = _matches_scene(noise=1.0, outlier_frac=0.3, seed=1)
-    res = SfM(SfM.presets[preset], "cpu", 0).run(scene, None)
+    # 1 px noise per coordinate: the RANSAC threshold follows the noise (the default 1 px suits SIFT's ~0.3 px)
+    res = SfM({**SfM.presets[preset], "verify_threshold_px": 1.5}, "cpu", 0).run(scene, None)
     assert res.registered.all()
     m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
-    # 1 px noise, ~500 points per view at 6 units, baselines of 1-4 units: errors of order 1e-3 rel
-    assert m["ate_rel"] < 0.01 and m["rot_err_deg"] < 0.2
+    # 1 px noise, ~500 points per view at 6 units, baselines of 1-4 units: errors of order 1e-3 rel.
+    # rot_err_deg is limited by the centre-based Sim(3) alignment (~ ate_rel rad); relative rotations are not
+    assert m["ate_rel"] < 0.01 and m["rot_err_deg"] < 0.5
+    # without outliers and with a plain L2 BA the same scene gives 0.075 deg (narrow view: rotation and
+    # translation trade off), so 0.2 deg leaves room for the robust loss and surviving outliers
+    assert _mean_relative_rotation_error_deg(res.world_from_cam, scene.world_from_cam) < 0.2
     assert res.stats["mean_reproj_error_px"] < 1.5
 
 
@@ -113,3 +118,23 @@ def test_sfm_unityhall_registers_all_views():
     res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
     assert res.registered.all()
     assert res.stats["mean_reproj_error_px"] < 1.0
+
+
+def test_sfm_recording_layout(tmp_path):
+    from harness.recording import Recorder, read_rrd_rows
+
+    scene = _matches_scene(n_views=4, noise=0.5, outlier_frac=0.2, seed=3, n_points=300)
+    path = tmp_path / "sfm.rrd"
+    with Recorder(path, method="sfm") as rec:
+        res = SfM({**SfM.presets["default"], "n_log_pairs": 2}, "cpu", 0).run(scene, rec)
+    assert res.registered.all()
+    rows = read_rrd_rows(path)
+    names = set(rows)
+    # matches before / after RANSAC, linear vs nonlinear triangulation, cameras along `frame`, curves
+    assert any(e.startswith("matches/") and e.endswith("/raw") for e in names)
+    assert any(e.startswith("matches/") and e.endswith("/ransac") for e in names)
+    assert any(e.endswith("init_points_linear") for e in names) and any(e.endswith("init_points_nonlinear") for e in names)
+    cams = [e for e in names if e.startswith("world/sfm/cam_") and e.count("/") == 2]
+    assert len(cams) == 4 and all(rows[e].get("frame", 0) > 0 for e in cams)
+    assert any(e.startswith("metrics/") and "reproj_error_px" in e for e in names)
+    assert any(e.startswith("metrics/") and "ba_cost" in e for e in names)

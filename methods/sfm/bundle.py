@@ -207,12 +207,26 @@ def bundle_adjust_schur(
     Kobs = K[obs_cam]
     oslot = slot[obs_cam]
     ofree = oslot >= 0
-    # sparsity of W (camera-point coupling) for the Schur complement S = U - W V^-1 W^T, built once
+    # sparsity of W (camera-point coupling) for the Schur complement S = U - W V^-1 W^T, built once; each
+    # iteration only refills .data through `w_perm` (no COO -> CSR conversion, no index sorting)
     f_idx = np.flatnonzero(ofree)
     w_rows = (6 * oslot[f_idx][:, None, None] + np.arange(6)[None, :, None]).repeat(3, 2).ravel()
     w_cols = (3 * obs_point[f_idx][:, None, None] + np.arange(3)[None, None, :]).repeat(6, 1).ravel()
-    v_rows = (3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2).ravel()
-    v_cols = (3 * np.arange(P)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, 1).ravel()
+    W_struct = sp.csr_matrix((np.arange(len(w_rows), dtype=np.float64) + 1, (w_rows, w_cols)), shape=(6 * nf, 3 * P))
+    W_struct.sort_indices()
+    w_perm = W_struct.data.astype(np.int64) - 1
+    WT_struct = W_struct.T.tocsr()
+    WT_struct.sort_indices()
+    wt_perm = WT_struct.data.astype(np.int64) - 1
+    # summation matrices: per-observation blocks -> per-point / per-camera sums by one sparse product
+    sum_pt = sp.csr_matrix((np.ones(M), (obs_point, np.arange(M))), shape=(P, M))
+    sum_cam = sp.csr_matrix((np.ones(len(f_idx)), (oslot[f_idx], np.arange(len(f_idx)))), shape=(nf, len(f_idx)))
+
+    dense_schur = 6 * nf * 3 * P <= 10_000_000
+
+    def outer2(A, B):
+        """sum_k A[:, k, :] outer B[:, k, :] for (M, 2, a), (M, 2, b) -> (M, a, b)."""
+        return A[:, 0, :, None] * B[:, 0, None, :] + A[:, 1, :, None] * B[:, 1, None, :]
 
     def residuals(R, t, X):
         p = np.einsum("mij,mj->mi", R[obs_cam], X[obs_point]) + t[obs_cam]
@@ -237,40 +251,59 @@ def bundle_adjust_schur(
         Jrot = -Jp @ hat(p - t[obs_cam])
         Jc = np.concatenate([Jrot, Jp], 2)  # (M, 2, 6)
         wr = w[:, None] * r
-        # point blocks
-        V = np.zeros((P, 3, 3))
-        np.add.at(V, obs_point, np.einsum("mki,mkj->mij", JX * w[:, None, None], JX))
-        gp = np.zeros((P, 3))
-        np.add.at(gp, obs_point, np.einsum("mki,mk->mi", JX, wr))
-        U = np.zeros((nf, 6, 6))
-        gc = np.zeros((nf, 6))
-        Jcf = Jc[ofree]
-        np.add.at(U, oslot[ofree], np.einsum("mki,mkj->mij", Jcf * w[ofree, None, None], Jcf))
-        np.add.at(gc, oslot[ofree], np.einsum("mki,mk->mi", Jcf, wr[ofree]))
-        Wm = np.einsum("mki,mkj->mij", Jcf * w[ofree, None, None], JX[ofree])  # (Mf, 6, 3)
-        Wsp = sp.csr_matrix((Wm.ravel(), (w_rows, w_cols)), shape=(6 * nf, 3 * P))
+        # point blocks, camera blocks and coupling, IRLS-weighted
+        JXw = JX * w[:, None, None]
+        V = (sum_pt @ outer2(JXw, JX).reshape(M, 9)).reshape(P, 3, 3)
+        gp = sum_pt @ (JX[:, 0] * wr[:, 0:1] + JX[:, 1] * wr[:, 1:2])
+        Jcf = Jc[f_idx]
+        Jcfw = Jcf * w[f_idx, None, None]
+        U = (sum_cam @ outer2(Jcfw, Jcf).reshape(-1, 36)).reshape(nf, 6, 6)
+        gc = sum_cam @ (Jcf[:, 0] * wr[f_idx, 0:1] + Jcf[:, 1] * wr[f_idx, 1:2])
+        Wm = outer2(Jcfw, JX[f_idx]).ravel()  # (Mf, 6, 3) flattened
+        Wsp = W_struct.copy()
+        Wsp.data = Wm[w_perm]
+        WTsp = WT_struct.copy()
+        WTsp.data = Wm[wt_perm]
+        if dense_schur:
+            Wd = np.zeros((6 * nf, 3 * P))
+            Wd[w_rows, w_cols] = Wm
+        Wm = Wm.reshape(-1, 6, 3)
+        eye3 = np.eye(3)
+        eye6 = np.eye(6)
         improved = False
         converged = False
         for _ in range(10):
-            Vd = V + lam * (np.einsum("pii->pi", V)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+            Vd = V + lam * (np.einsum("pii->pi", V)[:, :, None] * eye3 + 1e-9 * eye3)
             Vinv = np.linalg.inv(Vd)
             if nf:
-                Ud = U + lam * (np.einsum("cii->ci", U)[:, :, None] * np.eye(6) + 1e-9 * np.eye(6))
-                Vsp = sp.csr_matrix((Vinv.ravel(), (v_rows, v_cols)), shape=(3 * P, 3 * P))
-                WV = Wsp @ Vsp
-                S = sp.block_diag(list(Ud)).toarray() - (WV @ Wsp.T).toarray()
-                rhs = gc.ravel() - WV @ gp.ravel()
+                Ud = U + lam * (np.einsum("cii->ci", U)[:, :, None] * eye6 + 1e-9 * eye6)
+                # Y = W V^-1 per observation, same sparsity as W
+                Vo = Vinv[obs_point[f_idx]]
+                Y = (Wm[:, :, :, None] * Vo[:, None, :, :]).sum(2).ravel()
+                if dense_schur:
+                    # (6C x 3P) dense products beat the sparse ones while the matrices fit in ~80 MB
+                    Yd = np.zeros((6 * nf, 3 * P))
+                    Yd[w_rows, w_cols] = Y
+                    S = -(Yd @ Wd.T)
+                    Ysp = Yd
+                else:
+                    Ysp = W_struct.copy()
+                    Ysp.data = Y[w_perm]
+                    S = -(Ysp @ WTsp).toarray()
+                for c in range(nf):
+                    S[6 * c: 6 * c + 6, 6 * c: 6 * c + 6] += Ud[c]
+                rhs = gc.ravel() - Ysp @ gp.ravel()
                 try:
                     dc = -np.linalg.solve(S, rhs).reshape(nf, 6)
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
                 # dp = -V^-1 (gp + W^T dc)
-                t_p = gp + (Wsp.T @ dc.ravel()).reshape(P, 3)
+                t_p = gp + (WTsp @ dc.ravel()).reshape(P, 3)
             else:
                 dc = np.zeros((0, 6))
                 t_p = gp
-            dX = -np.einsum("pij,pj->pi", Vinv, t_p)
+            dX = -(Vinv * t_p[:, None, :]).sum(2)
             R_new = R.copy()
             t_new = t.copy()
             R_new[free] = so3_exp(dc[:, :3]) @ R[free]

@@ -93,10 +93,10 @@ def sampson_distance_sq(F: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray) -> np
     """
     xa = homogeneous(uv_a)
     xb = homogeneous(uv_b)
-    Fxa = np.einsum("...ij,nj->...ni", F, xa)  # epipolar lines in b
-    Ftxb = np.einsum("...ji,nj->...ni", F, xb)  # lines in a
-    num = np.einsum("ni,...ni->...n", xb, Fxa) ** 2
-    den = Fxa[..., 0] ** 2 + Fxa[..., 1] ** 2 + Ftxb[..., 0] ** 2 + Ftxb[..., 1] ** 2
+    Fxa = np.matmul(F, xa.T)  # (..., 3, N) epipolar lines in b
+    Ftxb = np.matmul(np.swapaxes(F, -1, -2), xb.T)  # lines in a
+    num = np.sum(xb.T * Fxa, -2) ** 2
+    den = Fxa[..., 0, :] ** 2 + Fxa[..., 1, :] ** 2 + Ftxb[..., 0, :] ** 2 + Ftxb[..., 1, :] ** 2
     return num / np.maximum(den, 1e-300)
 
 
@@ -123,10 +123,11 @@ def _homography_batch(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
 
 def homography_transfer_error_sq(H: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray) -> np.ndarray:
     """Squared transfer error |uv_b - H(uv_a)|^2 [px^2]; H (B, 3, 3) -> (B, N)."""
-    p = np.einsum("bij,nj->bni", H, homogeneous(uv_a))
+    p = np.matmul(H, homogeneous(uv_a).T)  # (B, 3, N): batched matmul, far faster than einsum here
     with np.errstate(divide="ignore", invalid="ignore"):
-        q = p[..., :2] / p[..., 2:3]
-    e = np.sum((q - uv_b) ** 2, -1)
+        du = p[:, 0] / p[:, 2] - uv_b[:, 0]
+        dv = p[:, 1] / p[:, 2] - uv_b[:, 1]
+    e = du * du + dv * dv
     return np.where(np.isfinite(e), e, np.inf)
 
 

@@ -205,7 +205,7 @@ class IncrementalMapper:
         self.r.points[drop] = np.nan
         return int(bad.sum())
 
-    def bundle(self, max_nfev: int) -> None:
+    def bundle(self, max_nfev: int, ftol: float = 1e-6) -> None:
         t = self.tracks
         has_pt = np.isfinite(self.r.points[:, 0])
         sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
@@ -222,10 +222,10 @@ class IncrementalMapper:
                 self.obs_uv[sel], self.K[cams])
         if self.cfg["ba_solver"] == "schur":
             res = bundle_adjust_schur(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
-                                      max_iters=max_nfev)
+                                      max_iters=max_nfev, ftol=ftol)
         else:
             res = bundle_adjust(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
-                                max_nfev=max_nfev, use_analytic=self.cfg["ba_jacobian"] == "analytic")
+                                max_nfev=max_nfev, ftol=ftol, use_analytic=self.cfg["ba_jacobian"] == "analytic")
         self.r.cam_from_world[cams] = res.cam_from_world
         self.r.points[pts] = res.points
         self.n_ba += 1
@@ -246,9 +246,11 @@ class IncrementalMapper:
         e, _ = self._obs_errors(sel)
         return float(np.mean(e))
 
-    def _global_refine(self, max_nfev: int, rounds: int = 2) -> None:
+    def _global_refine(self, max_nfev: int, rounds: int = 2, ftol: float | None = None) -> None:
+        # intermediate BAs only need to be good enough for the next registrations: looser tolerance
+        ftol = float(self.cfg["ba_ftol"]) if ftol is None else ftol
         for _ in range(rounds):
-            self.bundle(max_nfev)
+            self.bundle(max_nfev, ftol)
             self.triangulate()
             if self.filter_points() == 0:
                 break
@@ -424,7 +426,7 @@ class IncrementalMapper:
             else:
                 self.filter_points()
             self._log_progress(img)
-        self._global_refine(self.cfg["final_ba_max_nfev"], rounds=3)
+        self._global_refine(self.cfg["final_ba_max_nfev"], rounds=3, ftol=1e-6)
         self.r.stats["mean_reproj_error_px"] = self.mean_reprojection_error()
         self.r.stats["n_points"] = int(np.isfinite(self.r.points[:, 0]).sum())
         self.r.stats["n_ba"] = self.n_ba

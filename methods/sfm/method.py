@@ -44,7 +44,7 @@ _DEFAULT = {
     "ratio": 0.8,  # Lowe ratio test
     "mutual": True,  # cross-check matches
     "verify": "usac_magsac",  # two-view verification: usac_magsac | ransac_e (cv2, 5-point) | ransac_f (own 8-point)
-    "verify_threshold_px": 2.0,  # RANSAC inlier threshold (Sampson / epipolar distance) [px]
+    "verify_threshold_px": 1.0,  # RANSAC inlier threshold (Sampson / epipolar distance) [px]
     "min_pair_inliers": 15,  # verified pair needs this many inliers
     "max_h_ratio": 0.9,  # pair is "planar" (no initial pair) if a homography explains this share of inliers
     "init_pose": "five_point",  # initial relative pose: five_point (cv2 USAC_MAGSAC E) | from_f (E = K^T F K)
@@ -58,20 +58,21 @@ _DEFAULT = {
     "min_pnp_inliers": 20,
     "max_reproj_px": 4.0,  # drop observations above this after triangulation / BA
     "min_tri_angle_deg": 1.5,  # drop points with a smaller triangulation angle
-    "ba_loss": "soft_l1",  # least_squares loss: linear | huber | soft_l1 | cauchy
+    "ba_loss": "cauchy",  # robust loss: linear | huber | soft_l1 | cauchy
     "ba_f_scale": 1.0,  # robust loss scale [px]
     "ba_solver": "schur",  # schur (own LM, Schur complement, IRLS) | scipy (least_squares, sparse Jacobian, lsmr)
     "ba_jacobian": "analytic",  # scipy solver: analytic | sparsity (finite differences over the visibility pattern)
     "ba_growth": 1.3,  # global BA when the registered count grew by this factor since the last one
     "ba_every_until": 4,  # ... and after every registration up to this many views
     "ba_max_nfev": 20,
+    "ba_ftol": 1e-4,  # relative cost decrease that ends an intermediate BA (the final one uses 1e-6)
     "final_ba_max_nfev": 60,
     "max_models": 3,  # when views stay unregistered, grow new models from pairs among them; keep the largest
     "n_log_pairs": 6,
     "blas_threads": 1,  # OpenBLAS threads during the run (small dense problems: 1 is fastest); 0 = unchanged  # pairs whose matches go to the recording (before / after RANSAC)
 }
 
-_SEED = {**_DEFAULT, "verify": "ransac_f", "verify_threshold_px": 1.5, "init_pose": "from_f", "pnp": "linear",
+_SEED = {**_DEFAULT, "verify": "ransac_f", "verify_threshold_px": 1.5, "ba_loss": "soft_l1", "init_pose": "from_f", "pnp": "linear",
          "ba_solver": "scipy"}
 
 
