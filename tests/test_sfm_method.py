@@ -70,10 +70,11 @@ def test_sfm_matches_noise_and_outliers(preset):
     assert res.stats["mean_reproj_error_px"] < 1.5
 
 
-def test_sfm_same_seed_same_numbers():
+@pytest.mark.parametrize("preset", ["default", "seed"])
+def test_sfm_same_seed_same_numbers(preset):
     scene = _matches_scene(noise=0.5, outlier_frac=0.2, seed=2)
-    a = SfM(SfM.presets["seed"], "cpu", 3).run(scene, None)
-    b = SfM(SfM.presets["seed"], "cpu", 3).run(scene, None)
+    a = SfM(SfM.presets[preset], "cpu", 3).run(scene, None)
+    b = SfM(SfM.presets[preset], "cpu", 3).run(scene, None)
     assert np.array_equal(a.world_from_cam[a.registered], b.world_from_cam[b.registered])
 
 

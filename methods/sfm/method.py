@@ -68,12 +68,14 @@ _DEFAULT = {
     "ba_ftol": 1e-4,  # relative cost decrease that ends an intermediate BA (the final one uses 1e-6)
     "final_ba_max_nfev": 60,
     "max_models": 3,  # when views stay unregistered, grow new models from pairs among them; keep the largest
-    "n_log_pairs": 6,
-    "blas_threads": 1,  # OpenBLAS threads during the run (small dense problems: 1 is fastest); 0 = unchanged  # pairs whose matches go to the recording (before / after RANSAC)
+    "n_log_pairs": 6,  # pairs whose matches go to the recording (before / after RANSAC)
+    "blas_threads": 1,  # OpenBLAS threads during the run (small dense problems: 1 is fastest); 0 = unchanged
 }
 
-_SEED = {**_DEFAULT, "verify": "ransac_f", "verify_threshold_px": 1.5, "ba_loss": "soft_l1", "init_pose": "from_f", "pnp": "linear",
-         "ba_solver": "scipy"}
+_SEED = {**_DEFAULT, "verify": "ransac_f", "verify_threshold_px": 1.5, "init_pose": "from_f", "pnp": "linear",
+         "ba_solver": "scipy",
+         # scipy applies the loss per residual coordinate; Cauchy there down-weights good residuals too much
+         "ba_loss": "soft_l1"}
 
 
 class SfM:
