@@ -287,3 +287,31 @@ def test_object_pivot_orbits_about_the_looked_at_point():
     assert np.allclose(p_cam[:3], [0.0, 0.0, depth], atol=1e-5)
     assert np.linalg.norm(moved[:3, 3]) == pytest.approx(depth, abs=1e-5)
     assert not np.allclose(moved[:3, 3], pose[:3, 3], atol=1e-2)
+
+
+def test_grid_level_weights_keep_the_coarsest_level_open():
+    from methods.nerf.field import level_weights
+
+    assert torch.allclose(level_weights(0.0, 4), torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    assert torch.allclose(level_weights(1.5, 4), torch.tensor([1.0, 1.0, 0.5, 0.0]), atol=1e-6)
+    assert torch.allclose(level_weights(3.0, 4), torch.ones(4))
+
+
+def test_fix_first_auto_pins_a_camera_except_for_noise_init(monkeypatch):
+    import methods.nerf.trainer as trainer_mod
+
+    seen = {}
+    real = trainer_mod.NerfTrainer
+
+    class Spy(real):
+        def __init__(self, config, images, K, init, train, fixed, *a, **k):
+            seen[config["init"]] = fixed.copy()
+            super().__init__(config, images, K, init, train, fixed, *a, **k)
+
+    monkeypatch.setattr(trainer_mod, "NerfTrainer", Spy)
+    scene = tiny_scene(n=4)
+    for init in ("noise", "reference"):
+        cfg = {**Barf.presets["default"], **REDUCED, "steps": 2, "init": init}
+        Barf(cfg, "cpu", 0).run(scene, NullRecorder())
+    assert seen["noise"].sum() == 0
+    assert seen["reference"].tolist() == [True, False, False, False]

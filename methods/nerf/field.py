@@ -16,12 +16,19 @@ import torch.nn.functional as F
 from methods.nerf.encoding import c2f_weights, positional_encoding
 
 
+def level_weights(alpha: float, n_levels: int, device=None) -> torch.Tensor:
+    """Coarse-to-fine weights (n_levels,) of grid levels: the coarsest level is always open (as BARF always
+    passes the raw coordinates), level l >= 1 opens as alpha goes from l - 1 to l (alpha in [0, n_levels - 1])."""
+    return torch.cat([torch.ones(1, device=device), c2f_weights(alpha, n_levels - 1, device)])
+
+
 class MLPField(torch.nn.Module):
     """BARF-style field: PE(x) (n_freqs bands, gated) -> `depth` x `width` ReLU MLP -> (sigma, rgb)."""
 
     def __init__(self, n_freqs: int = 6, width: int = 128, depth: int = 4):
         super().__init__()
         self.n_bands = n_freqs
+        self.n_c2f = n_freqs  # alpha runs over [0, n_freqs]
         layers, d_in = [], 3 * (1 + 2 * n_freqs)
         for _ in range(depth):
             layers += [torch.nn.Linear(d_in, width), torch.nn.ReLU()]
@@ -46,6 +53,7 @@ class GridField(torch.nn.Module):
         gen = torch.Generator().manual_seed(seed)
         self.resolutions = tuple(int(r) for r in resolutions)
         self.n_bands = len(self.resolutions)
+        self.n_c2f = self.n_bands - 1  # alpha runs over [0, L - 1]; level 0 always open
         self.channels = channels
         self.grids = torch.nn.ParameterList(
             [torch.nn.Parameter(1e-2 * torch.randn(1, channels, r, r, r, generator=gen)) for r in self.resolutions]
@@ -56,7 +64,7 @@ class GridField(torch.nn.Module):
 
     def features(self, x: torch.Tensor, alpha: float) -> torch.Tensor:
         """Gated, concatenated trilinear features (P, L * channels) at points x (P, 3) in [-1, 1]^3."""
-        w = c2f_weights(alpha, self.n_bands, x.device)
+        w = level_weights(alpha, self.n_bands, x.device)
         coords = x.view(1, 1, 1, -1, 3)  # grid_sample's (x, y, z) index (W, H, D) of the volume
         feats = []
         for level, grid in enumerate(self.grids):
@@ -103,6 +111,7 @@ class TriplaneField(torch.nn.Module):
         gen = torch.Generator().manual_seed(seed)
         self.resolutions = tuple(int(r) for r in resolutions)
         self.n_bands = len(self.resolutions)
+        self.n_c2f = self.n_bands - 1  # alpha runs over [0, L - 1]; level 0 always open
         self.channels = channels
         self.combine = combine
         # product (K-Planes): a level's feature is the Hadamard product of its three planes, which can carve
@@ -120,7 +129,7 @@ class TriplaneField(torch.nn.Module):
 
     def features(self, x: torch.Tensor, alpha: float) -> torch.Tensor:
         """Gated features (P, L * 3 * channels) at points x (P, 3) in [-1, 1]^3."""
-        w = c2f_weights(alpha, self.n_bands, x.device)
+        w = level_weights(alpha, self.n_bands, x.device)
         feats = []
         for level, planes in enumerate(self.planes):
             if float(w[level]) == 0.0:

@@ -109,7 +109,7 @@ class NerfTrainer:
     # ---------------------------------------------------------------------------------------------
     def alpha(self) -> float:
         """Coarse-to-fine progress in [0, n_bands] (all bands open without c2f)."""
-        nb = self.field.n_bands
+        nb = self.field.n_c2f
         if not self.coarse_to_fine:
             return float(nb)
         return c2f_alpha(self.it / max(self.steps, 1), nb, float(self.cfg["c2f_start"]), float(self.cfg["c2f_end"]))
