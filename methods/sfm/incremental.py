@@ -19,7 +19,7 @@ from methods.sfm.bundle import bundle_adjust, bundle_adjust_schur
 from methods.sfm.epipolar import disambiguate_pose, essential_from_fundamental
 from methods.sfm.errors import DegenerateError
 from methods.sfm.features import Correspondences
-from methods.sfm.pnp import normalised_coords, pnp_nonlinear, pnp_ransac_cv2, pnp_ransac_linear
+from methods.sfm.pnp import normalised_coords, pnp_nonlinear, pnp_ransac_cv2, pnp_ransac_linear, reprojection_error_sq
 from methods.sfm.triangulation import (
     max_ray_angles_grouped, triangulate_linear_grouped, triangulate_nonlinear, triangulate_linear,
 )
@@ -355,8 +355,20 @@ class IncrementalMapper:
                     T, inl = pnp_ransac_linear(X, uv, self.K[img], self.cfg["pnp_threshold_px"], self.rng)
                 else:
                     T, inl = pnp_ransac_cv2(X, uv, self.K[img], self.cfg["pnp_threshold_px"], flag=self.cfg["pnp"])
-                if self.cfg["pnp_refine"] and inl.sum() >= 6:
-                    T = pnp_nonlinear(X[inl], uv[inl], self.K[img], T)
+                if self.cfg["pnp_refine"]:
+                    # nonlinear refinement, then re-select inliers under the refined pose (a minimal 6-point
+                    # DLT is unstable when the points' depth range is small, so RANSAC's inlier set can be
+                    # far too small; this local optimisation recovers it)
+                    thr2 = self.cfg["pnp_threshold_px"] ** 2
+                    for _ in range(3):
+                        if inl.sum() < 6:
+                            break
+                        T = pnp_nonlinear(X[inl], uv[inl], self.K[img], T)
+                        new = reprojection_error_sq(T[None], X, uv, self.K[img])[0] < thr2
+                        if new.sum() <= inl.sum():
+                            inl = new if new.sum() >= 6 else inl
+                            break
+                        inl = new
             except DegenerateError as exc:
                 self.log(f"image {img}: PnP failed ({exc})")
                 failed[img] = counts[img]
