@@ -297,7 +297,7 @@ def test_grid_level_weights_keep_the_coarsest_level_open():
     assert torch.allclose(level_weights(3.0, 4), torch.ones(4))
 
 
-def test_fix_first_auto_pins_a_camera_except_for_noise_init(monkeypatch):
+def test_fix_first_pins_the_first_training_camera(monkeypatch):
     import methods.nerf.trainer as trainer_mod
 
     seen = {}
@@ -310,8 +310,8 @@ def test_fix_first_auto_pins_a_camera_except_for_noise_init(monkeypatch):
 
     monkeypatch.setattr(trainer_mod, "NerfTrainer", Spy)
     scene = tiny_scene(n=4)
-    for init in ("noise", "reference"):
-        cfg = {**Barf.presets["default"], **REDUCED, "steps": 2, "init": init}
+    for init, fix in (("noise", False), ("reference", True)):
+        cfg = {**Barf.presets["default"], **REDUCED, "steps": 2, "init": init, "fix_first": fix}
         Barf(cfg, "cpu", 0).run(scene, NullRecorder())
     assert seen["noise"].sum() == 0
     assert seen["reference"].tolist() == [True, False, False, False]

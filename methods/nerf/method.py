@@ -8,7 +8,7 @@ Initial poses (`init`):
   <method>         run that registered method (its default preset) first and refine its poses
   <path>.json      refine the poses of an earlier run: reads the .npz beside the JSON (world_from_cam,
                    registered, K). Images that run did not register are left out and stay unregistered.
-The first usable camera is held fixed (the gauge; `fix_first`, not for init=noise). Results are in the method's own frame (the initial
+The first usable camera is held fixed (the gauge; `fix_first`). Results are in the method's own frame (the initial
 poses' frame, object-centred and rescaled internally, then mapped back).
 """
 
@@ -55,9 +55,8 @@ _BASE = {
     "c2f_end": 0.5,
     "white_background": True,
     "pose_pivot": "camera",    # camera: corrections rotate about the camera centre; object: about the point it looks at (box space)
-    "fix_first": "auto",       # hold the first training camera fixed (the gauge): true | false | auto (all but
-                               # init=noise: there every camera is an independent draw, and pinning one noisy
-                               # camera forces a slow collective rotation of all the others onto its error)
+    "fix_first": True,         # hold the first training camera fixed (the gauge). Also for init=noise: on lego
+                               # (tiny) it gave 2.4 deg against 5.1 deg with every camera free
     "holdout_every": 0,        # > 0: every k-th image is held out for psnr_test (not registered)
     "n_test_views": 8,         # at most this many held-out views are rendered for psnr_test
     "test_pose_steps": 100,    # BARF's test-time pose refinement of held-out views (field frozen)
@@ -201,10 +200,7 @@ class NerfBase:
                 init_norm = norm_from_world @ np.where(np.isfinite(init_poses), init_poses, 0.0)
                 init_norm[:, :3, :3] = np.where(np.isfinite(init_poses[:, :3, :3]), init_poses[:, :3, :3], np.eye(3))
                 fixed = np.zeros(n, bool)
-                fix = str(cfg["fix_first"]).lower()
-                if fix not in ("auto", "true", "false"):
-                    raise HarnessError(f"fix_first={cfg['fix_first']}: expected auto, true or false")
-                if fix == "true" or (fix == "auto" and str(cfg["init"]) != "noise"):
+                if bool(cfg["fix_first"]):
                     fixed[np.flatnonzero(train)[0]] = True
                 space = self._space(scene, init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], s)
                 pivot = None
@@ -371,7 +367,7 @@ class NerfBase:
 
 # tiny: sized for ~15 minutes on a 2-core CPU (100 px, 2048 rays x 16 samples in the box, tri-planes
 # 16..128); medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU).
-_TINY = dict(max_size=100, n_rays=4096, n_samples=16, grid_resolutions=[16, 32, 64, 128], steps=1500,
+_TINY = dict(max_size=100, n_rays=2048, n_samples=16, grid_resolutions=[16, 32, 64, 128], steps=1500,
              lr_pose=2e-2, lr_pose_end=2e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False, num_threads=1)
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
                lr_pose=5e-3, lr_pose_end=1e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False)
