@@ -384,6 +384,9 @@ class Barf(NerfBase):
         "tiny": _preset(**_TINY),
         "medium": _preset(**_MEDIUM),
         "paper": _preset(**_PAPER),
+        # the smallest run that exercises everything (tests/test_all_methods.py)
+        "test": _preset(**{**_TINY, "steps": 20, "n_rays": 128, "n_samples": 8, "max_size": 32,
+                           "grid_resolutions": [8, 16], "log_every": 10, "render_every": 10, "progress": False}),
     }
 
 
