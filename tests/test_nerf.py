@@ -315,3 +315,18 @@ def test_fix_first_pins_the_first_training_camera(monkeypatch):
         Barf(cfg, "cpu", 0).run(scene, NullRecorder())
     assert seen["noise"].sum() == 0
     assert seen["reference"].tolist() == [True, False, False, False]
+
+
+def test_recording_has_camera_steps_renders_and_curves(tmp_path):
+    from harness.recording import Recorder, read_rrd_rows
+
+    scene = tiny_scene(n=4)
+    cfg = {**Barf.presets["default"], **REDUCED, "init": "noise", "render_every": 10}
+    path = tmp_path / "barf.rrd"
+    with Recorder(path, method="barf") as rec:
+        Barf(cfg, "cpu", 0).run(scene, rec)
+    rows = read_rrd_rows(path)
+    view = 2  # the middle training image
+    for entity in ["metrics/barf_rot_deg", "metrics/loss", "metrics/psnr_train", "metrics/c2f_alpha",
+                   f"render/{view}/rgb", f"render/{view}/depth", "world/barf/cam_1"]:
+        assert rows.get(entity, {}).get("step", 0) >= 2, entity
