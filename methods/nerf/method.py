@@ -367,7 +367,7 @@ class NerfBase:
 
 # tiny: sized for ~15 minutes on a 2-core CPU (100 px, 2048 rays x 16 samples in the box, tri-planes
 # 16..128); medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU).
-_TINY = dict(max_size=100, n_rays=2048, n_samples=16, grid_resolutions=[16, 32, 64, 128], steps=1500,
+_TINY = dict(max_size=100, n_rays=2048, n_samples=16, grid_resolutions=[16, 32, 64, 128], steps=6000,
              lr_pose=2e-2, lr_pose_end=2e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False, num_threads=1)
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
                lr_pose=5e-3, lr_pose_end=1e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False)
