@@ -1,0 +1,31 @@
+"""One reduced run of every registered method through the real runner (nerfstudio's integration-test idea).
+
+Each method runs with its "test" preset when it has one (the smallest configuration that exercises the whole
+method), else "default", on a small synthetic forward-facing scene. The assertion is on behaviour every
+method shares: the run completes, writes its files, registers the anchor view at least, and reports metrics.
+Accuracy bars per method live in that method's own tests.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from harness import registry, runner
+
+
+@pytest.mark.parametrize("method", sorted(registry.METHODS))
+def test_reduced_run_of_every_method(method, tmp_path):
+    cls = registry.method_class(method)
+    preset = "test" if "test" in cls.presets else "default"
+    req = runner.RunRequest(method=method, dataset="synthetic-forward", preset=preset, out_dir=tmp_path,
+                            device="cpu", overrides={"dataset.n_views": "8", "dataset.width": "256",
+                                                     "dataset.height": "192"})
+    res = runner.run(req)
+    assert res["status"] == "ok", res["error"]
+    assert res["n_images"] == 8 and res["n_registered"] >= 3
+    assert res["metrics"]["ate_rel"] is not None and res["metrics"]["ate_rel"] >= 0
+    saved = json.loads(Path(res["_json_path"]).read_text())
+    assert saved["status"] == "ok" and Path(saved["recording"]).stat().st_size > 0
