@@ -112,7 +112,7 @@ def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_pa
                             json_path=Path(json_path) if json_path else None, debug=debug)
     console = _console()
     with console.status(f"[bold]{method}[/] on [bold]{dataset}[/] ..."):
-        results = runner.run(req, console=console)
+        results = runner.run(req)
     _print_run(results)
     if spawn:
         _open_viewer(Path(results["recording"]))

@@ -56,8 +56,8 @@ register_method("nerf", "methods.nerf.method:Nerf", "NeRF with poses frozen (kno
 register_method("sfm", "methods.sfm.method:SfM", "classical incremental SfM written here (SIFT or given matches, 5-/8-point, PnP, sparse BA; preset seed = course pipeline)")
 
 
-LLFF_SOURCE = "download nerf_llff_data.zip from the NeRF authors' Google Drive (see README 'Data') and unpack it under the data root"
-BLENDER_SOURCE = "download nerf_synthetic.zip from the NeRF authors' Google Drive (see README 'Data') and unpack it under the data root"
+LLFF_SOURCE = "download nerf_llff_data.zip from the NeRF authors' Google Drive (see README 'Datasets') and unpack it under the data root"
+BLENDER_SOURCE = "download nerf_synthetic.zip from the NeRF authors' Google Drive (see README 'Datasets') and unpack it under the data root"
 STRECHA_SOURCE = "Strecha et al. CVPR 2008 multi-view benchmark (EPFL CVLab); lay out as strecha/<scene>/images_4 + gt_dense_cameras"
 MIDDLEBURY_SOURCE = "vision.middlebury.edu/mview (templeSparseRing.zip, dinoSparseRing.zip); unpack under middlebury/"
 COURSE_SOURCE = "WPI RBE549 SfM project data (images, calibration.txt, matchingI.txt) under rbe549/<scene>"

@@ -162,7 +162,7 @@ def prepare(req: RunRequest):
     return method_cls, config, dataset_over, resolved
 
 
-def run(req: RunRequest, console=None) -> dict:
+def run(req: RunRequest) -> dict:
     """Execute one run and write its files. Returns the results dict (the JSON).
 
     Raises HarnessError for bad input before writing anything. A failure inside the method is recorded as
