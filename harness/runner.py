@@ -230,12 +230,14 @@ def run(req: RunRequest) -> dict:
     results["registered"] = [bool(r) for r in result.registered]
     results["stats"] = {k: (_finite_or_none(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
                         for k, v in result.stats.items()}
-    if scene.world_from_cam is not None and results["status"] == "ok":
-        from harness.metrics import evaluate_poses
+    from harness.metrics import evaluate_poses
 
-        metrics = evaluate_poses(result.world_from_cam, scene.world_from_cam, result.registered)
-        results["metrics"] = {k: (_finite_or_none(v) if isinstance(v, (int, float, np.floating, np.integer)) or v is None else v)
-                              for k, v in metrics.items()}
+    # every metric key is present; null where the scene has no reference poses or the run did not finish
+    reference = scene.world_from_cam if results["status"] == "ok" else None
+    metrics = evaluate_poses(result.world_from_cam, reference, result.registered)
+    results["metrics"] = {k: (_finite_or_none(v) if isinstance(v, (int, float, np.floating, np.integer)) or v is None else v)
+                          for k, v in metrics.items()}
+    if reference is not None:
         _log_aligned(recorder, scene, result, req.method)
     results["time_s"] = {"total": None, "load": t_load, "method": t_method, **result.time_s}
 

@@ -157,6 +157,7 @@ def test_run_writes_json_npz_rrd_and_scores(tmp_path, oracle):
 def test_method_failure_is_recorded_in_one_line(tmp_path, oracle):
     res = runner.run(_tiny_request(tmp_path, fail="true"))
     assert res["status"] == "failed" and res["error"] == "FloatingPointError: solver diverged"
+    assert res["metrics"]["ate_rmse"] is None and res["metrics"]["n_registered"] == 0
     assert json.loads(Path(res["_json_path"]).read_text())["status"] == "failed"
 
 
