@@ -139,3 +139,27 @@ def test_sfm_recording_layout(tmp_path):
     assert len(cams) == 4 and all(rows[e].get("frame", 0) > 0 for e in cams)
     assert any(e.startswith("metrics/") and "reproj_error_px" in e for e in names)
     assert any(e.startswith("metrics/") and "ba_cost" in e for e in names)
+
+
+def test_threaded_matching_and_verification_equal_sequential():
+    """Threads only change the speed: matches, inlier masks and F are identical for 1 and 2 workers."""
+    from harness.registry import load_scene
+    from methods.sfm.features import Correspondences, match_all_pairs, sift_features, verify_all
+
+    scene = load_scene("synthetic-orbit", options={"n_views": 5, "width": 256, "height": 192})
+    corr = sift_features(scene.images, 2000)
+    outs = []
+    for workers in (1, 2):
+        raw = match_all_pairs(corr, 0.8, True, workers=workers)
+        pairs_corr = Correspondences(corr.keypoints, corr.colors, descriptors=corr.descriptors)
+        verify_all(pairs_corr, raw, scene.K, "usac_magsac", 1.0, 15, np.random.default_rng(0), workers=workers)
+        outs.append((raw, pairs_corr.pairs))
+    (raw1, v1), (raw2, v2) = outs
+    assert raw1.keys() == raw2.keys() and len(raw1) == 10
+    for key in raw1:
+        np.testing.assert_array_equal(raw1[key][0], raw2[key][0])
+        np.testing.assert_array_equal(raw1[key][1], raw2[key][1])
+        np.testing.assert_array_equal(v1[key].inliers, v2[key].inliers)
+        assert v1[key].kind == v2[key].kind
+        if v1[key].F is not None:
+            np.testing.assert_array_equal(v1[key].F, v2[key].F)

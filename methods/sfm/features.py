@@ -9,6 +9,8 @@ image are merged into one keypoint (that is what links pairwise matches into mul
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,11 +114,20 @@ def match_descriptors(d_i: np.ndarray, d_j: np.ndarray, ratio: float = 0.8, mutu
 
 
 def match_all_pairs(corr: Correspondences, ratio: float = 0.8, mutual: bool = True,
-                    pairs: list[tuple[int, int]] | None = None) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
-    """Raw (unverified) matches for every pair i < j (exhaustive unless `pairs` is given)."""
+                    pairs: list[tuple[int, int]] | None = None, workers: int = 0) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Raw (unverified) matches for every pair i < j (exhaustive unless `pairs` is given); `workers` threads
+    (0: one per core)."""
     n = len(corr.keypoints)
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)] if pairs is None else pairs
-    return {(i, j): match_descriptors(corr.descriptors[i], corr.descriptors[j], ratio, mutual) for i, j in pairs}
+    # pairs are independent and numpy's matrix products release the GIL, so threads use every core while
+    # BLAS itself runs single-threaded; results do not depend on the thread count
+    with ThreadPoolExecutor(max_workers=_workers(workers)) as pool:
+        matches = pool.map(lambda p: match_descriptors(corr.descriptors[p[0]], corr.descriptors[p[1]], ratio, mutual), pairs)
+        return dict(zip(pairs, matches))
+
+
+def _workers(workers: int) -> int:
+    return max(1, workers if workers > 0 else (os.cpu_count() or 1))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -164,9 +175,23 @@ def correspondences_from_scene_matches(scene) -> tuple[Correspondences, dict]:
 # Geometric verification
 
 
+def _essential_cv2(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
+                   threshold_px: float, confidence: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """cv2.findEssentialMat on K-normalised coordinates: (E (3, 3) or None, inlier mask or None)."""
+    import cv2
+
+    xi = normalised_coords(uv_i, K_i)
+    xj = normalised_coords(uv_j, K_j)
+    f = 0.5 * (K_i[0, 0] + K_i[1, 1] + K_j[0, 0] + K_j[1, 1]) / 2.0
+    method = cv2.USAC_MAGSAC if estimator == "usac_magsac" else cv2.RANSAC
+    E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=method, prob=confidence,
+                                   threshold=threshold_px / f, maxIters=10000)
+    return (None, None) if E is None or mask is None else (E[:3], mask)
+
+
 def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
                 threshold_px: float, rng: np.random.Generator, confidence: float = 0.999,
-                max_h_ratio: float = 0.9) -> tuple[np.ndarray, str, np.ndarray | None, float]:
+                max_h_ratio: float = 0.9, essential: tuple | None = None) -> tuple[np.ndarray, str, np.ndarray | None, float]:
     """Inliers (M,) of the matches under two-view geometry, the pair kind and F (pixel F, or None).
 
     estimator: "ransac_f" (own normalised 8-point RANSAC, Sampson distance, seed path) or "usac_magsac"
@@ -181,17 +206,10 @@ def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
         except DegenerateError:
             return np.zeros(m, bool), "failed", None, 0.0
     elif estimator in ("usac_magsac", "ransac_e"):
-        import cv2
-
-        xi = normalised_coords(uv_i, K_i)
-        xj = normalised_coords(uv_j, K_j)
-        f = 0.5 * (K_i[0, 0] + K_i[1, 1] + K_j[0, 0] + K_j[1, 1]) / 2.0
-        method = cv2.USAC_MAGSAC if estimator == "usac_magsac" else cv2.RANSAC
-        E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=method, prob=confidence,
-                                       threshold=threshold_px / f, maxIters=10000)
-        if E is None or mask is None:
+        E, mask = essential if essential is not None else _essential_cv2(
+            uv_i, uv_j, K_i, K_j, estimator, threshold_px, confidence)
+        if E is None:
             return np.zeros(m, bool), "failed", None, 0.0
-        E = E[:3]
         inl = mask.ravel().astype(bool)
         F = np.linalg.inv(K_j).T @ E @ np.linalg.inv(K_i)
     else:
@@ -203,11 +221,27 @@ def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
 
 
 def verify_all(corr: Correspondences, raw: dict, K: np.ndarray, estimator: str, threshold_px: float,
-               min_inliers: int, rng: np.random.Generator, confidence: float = 0.999, max_h_ratio: float = 0.9) -> None:
-    """Fill corr.pairs with verified matches; pairs below `min_inliers` are kept with kind "failed"."""
+               min_inliers: int, rng: np.random.Generator, confidence: float = 0.999, max_h_ratio: float = 0.9,
+               workers: int = 0) -> None:
+    """Fill corr.pairs with verified matches; pairs below `min_inliers` are kept with kind "failed".
+
+    With the USAC estimator the essential matrices of all pairs are found first, in `workers` threads (0: one per
+    core): cv2 releases the GIL and USAC seeds its own generator on every call, so the result equals the
+    sequential loop's. The parts that draw from `rng` then run in pair order, as before. (cv2.RANSAC draws from
+    a per-thread generator, so that estimator stays sequential.)
+    """
+    uv = {(i, j): (corr.keypoints[i][a], corr.keypoints[j][b]) for (i, j), (a, b) in raw.items()}
+    essentials: dict = {}
+    if estimator == "usac_magsac" and _workers(workers) > 1:
+        keys = [key for key in uv if len(uv[key][0]) >= 8]
+        with ThreadPoolExecutor(max_workers=_workers(workers)) as pool:
+            found = pool.map(lambda key: _essential_cv2(*uv[key], K[key[0]], K[key[1]], estimator, threshold_px,
+                                                        confidence), keys)
+            essentials = dict(zip(keys, found))
     for (i, j), (a, b) in raw.items():
-        uv_i, uv_j = corr.keypoints[i][a], corr.keypoints[j][b]
-        inl, kind, F, ratio = verify_pair(uv_i, uv_j, K[i], K[j], estimator, threshold_px, rng, confidence, max_h_ratio)
+        uv_i, uv_j = uv[(i, j)]
+        inl, kind, F, ratio = verify_pair(uv_i, uv_j, K[i], K[j], estimator, threshold_px, rng, confidence, max_h_ratio,
+                                          essential=essentials.get((i, j)))
         if inl.sum() < min_inliers:
             kind = "failed"
         corr.pairs[(i, j)] = PairMatches2D(a, b, inl, kind, F, ratio)

@@ -69,6 +69,7 @@ _DEFAULT = {
     "final_ba_max_nfev": 60,
     "max_models": 3,  # when views stay unregistered, grow new models from pairs among them; keep the largest
     "n_log_pairs": 6,  # pairs whose matches go to the recording (before / after RANSAC)
+    "threads": 0,  # threads for pairwise matching and verification (0: one per core; results do not depend on it)
     "blas_threads": 1,  # OpenBLAS threads during the run (small dense problems: 1 is fastest); 0 = unchanged
 }
 
@@ -120,9 +121,9 @@ class SfM:
                 corr, raw = correspondences_from_scene_matches(scene)
         with timer("matching"):
             if front == "sift":
-                raw = match_all_pairs(corr, float(cfg["ratio"]), bool(cfg["mutual"]))
+                raw = match_all_pairs(corr, float(cfg["ratio"]), bool(cfg["mutual"]), workers=int(cfg["threads"]))
             verify_all(corr, raw, scene.K, cfg["verify"], float(cfg["verify_threshold_px"]), int(cfg["min_pair_inliers"]),
-                       rng, max_h_ratio=float(cfg["max_h_ratio"]))
+                       rng, max_h_ratio=float(cfg["max_h_ratio"]), workers=int(cfg["threads"]))
         self._log_matches(scene, corr, rec)
         n_good = sum(pm.kind != "failed" for pm in corr.pairs.values())
         log(f"sfm: {n_good}/{len(corr.pairs)} verified pairs ({front} front end, {cfg['verify']})")
