@@ -21,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -29,6 +28,7 @@ import numpy as np
 
 from datasets.raycast import (Box, Sphere, TextureAtlas, cast_rays, flow_from_depth, image_rect, pixel_grid,
                               rows_times, surface_coordinates)
+from harness.atomic import atomic_write_npz
 from harness.errors import HarnessError
 from harness.geometry import intrinsics_matrix, look_at, scale_intrinsics, so3_exp
 from harness.scene import Provenance, Scene
@@ -514,16 +514,7 @@ def load(
 
 def _write_atomic(path: Path, arrays: dict) -> None:
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache is shareable
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_npz(path, **arrays)
     except OSError:
         pass  # an unwritable cache only costs a re-render next time
 

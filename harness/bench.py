@@ -13,6 +13,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from harness import runner
+from harness.atomic import atomic_write_bytes, atomic_write_json
 from harness.errors import HarnessError
 from harness.tables import markdown_table
 
@@ -61,8 +62,8 @@ def bench(methods: list[str], datasets: list[str], seeds: list[int], *, preset: 
                     progress(res)
     table = markdown_table(results)
     bench_dir.mkdir(parents=True, exist_ok=True)
-    runner.atomic_write_bytes(bench_dir / "table.md", (table + "\n").encode())
-    runner.atomic_write_json(bench_dir / "results.json", {
+    atomic_write_bytes(bench_dir / "table.md", (table + "\n").encode())
+    atomic_write_json(bench_dir / "results.json", {
         "bench_id": bench_id, "recording_id": recording_id, "methods": methods, "datasets": datasets,
         "seeds": seeds, "preset": preset, "overrides": overrides or {}, "runs": results})
     return results, table, bench_dir

@@ -19,12 +19,13 @@ little, so the presets weight rotation up.
 
 from __future__ import annotations
 
-import json
+import io
 import time
 from pathlib import Path
 
 import numpy as np
 
+from harness.atomic import atomic_write_bytes, atomic_write_json
 from methods.flow import FLOW_DEFAULTS
 from methods.transnet.data import AUG_DEFAULTS, PairPool, batch_arrays, build_pool
 from methods.transnet.model import MODEL_DEFAULTS
@@ -255,14 +256,11 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
             "model_config": model.config, "train_config": cfg, "provenance": provenance, "history": history,
             "format": "transnet-v1 (float16 weights)"}
     path = out_dir / "transnet.pt"
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)
+    atomic_write_bytes(path, buf.getvalue())
     meta = {k: ckpt[k] for k in ("model_config", "train_config", "provenance", "history", "format")}
-    json_path = path.with_suffix(".json")
-    tmp_json = json_path.with_suffix(".json.tmp")
-    tmp_json.write_text(json.dumps(meta, indent=1, default=str))
-    tmp_json.replace(json_path)
+    atomic_write_json(path.with_suffix(".json"), meta, indent=1)
     return path
 
 
