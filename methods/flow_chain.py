@@ -32,6 +32,18 @@ CHAIN_DEFAULTS: dict = {
     # the flow itself failed there (periodic texture, displacement too large for DIS), whatever the estimator says.
     # Consecutive pairs are always kept, so the graph stays connected like the chain. 0: keep every pair.
     "min_support": 0.8,
+    # graph: loop-closure candidates beyond the window. Every image is compared with all others on a small
+    # thumbnail (zero-mean normalised cross-correlation, `loop_candidates`); its `loops` most similar images more
+    # than `window` apart that look at least as alike as the scene's typical consecutive pair are flowed and
+    # estimated like any edge, and kept only if they pass the same `min_support` check. Closes orbits (the last
+    # view meets the first), which no window reaches. 0: no loop candidates.
+    "loops": 2,
+    # graph: how the centres are solved once the rotations are averaged. "vectors": c_j - c_i = R_i t_ij as given
+    # (lengths trusted as much as directions); "directions": directions trusted, lengths only a weak prior of
+    # weight `length_prior` (methods.posegraph.solve_translations_directions), for estimators whose directions are
+    # much better than their lengths (flow-essential: ~1 degree vs ~10 % from the median-depth unit).
+    "translations": "vectors",
+    "length_prior": 0.02,
     "anchor": "reference",  # first camera's pose: "reference" (the scene's first reference pose) or "identity"
     "flow_epe": True,  # measure flow end-point error against ground-truth flow where the scene has depth
     **FLOW_DEFAULTS,
@@ -55,6 +67,10 @@ def check_chain_config(config: dict) -> None:
         raise HarnessError(f"anchor: '{config['anchor']}' is not one of reference, identity")
     if int(config["window"]) < 1:
         raise HarnessError(f"window: {config['window']} must be >= 1")
+    if config["translations"] not in ("vectors", "directions"):
+        raise HarnessError(f"translations: '{config['translations']}' is not one of vectors, directions")
+    if int(config["loops"]) < 0:
+        raise HarnessError(f"loops: {config['loops']} must be >= 0")
     try:
         flow_config(config)
     except ValueError as exc:
@@ -64,6 +80,44 @@ def check_chain_config(config: dict) -> None:
 def pairs_for(n: int, chain: str, window: int) -> np.ndarray:
     """(E, 2) pairs: consecutive ones for the sequential chain, all within `window` for the graph."""
     return window_edges(n, 1 if chain == "sequential" else window)
+
+
+def thumbnail_similarity(images: list[np.ndarray], size_wh: tuple[int, int] = (32, 24)) -> np.ndarray:
+    """(N, N) zero-mean normalised cross-correlation of the images' gray thumbnails (area-downsampled to size_wh).
+
+    A cheap global appearance descriptor (in the spirit of place-recognition retrieval, without a learned one):
+    views of the same place from nearby poses correlate highly, views of different places hardly.
+    """
+    import cv2
+
+    desc = []
+    for image in images:
+        gray = image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image, np.uint8), cv2.COLOR_RGB2GRAY)
+        t = cv2.resize(gray, size_wh, interpolation=cv2.INTER_AREA).astype(np.float64).ravel()
+        t -= t.mean()
+        desc.append(t / max(np.linalg.norm(t), 1e-12))
+    desc = np.stack(desc)
+    return desc @ desc.T
+
+
+def loop_candidates(similarity: np.ndarray, window: int, per_image: int) -> np.ndarray:
+    """(L, 2) pairs (i, j), i < j, j - i > window: candidate loop closures by appearance.
+
+    similarity: (N, N) from `thumbnail_similarity`. For every image, its `per_image` most similar images more than
+    `window` apart whose similarity is at least the 25th percentile of the consecutive pairs' (so they look as alike
+    as neighbours typically do). Candidates still have to pass the geometric check of the caller.
+    """
+    n = len(similarity)
+    if per_image <= 0 or n < window + 2:
+        return np.zeros((0, 2), int)
+    floor = float(np.percentile(np.diag(similarity, 1), 25))
+    out = set()
+    for i in range(n):
+        far = np.flatnonzero(np.abs(np.arange(n) - i) > window)
+        far = far[similarity[i, far] >= floor]
+        for j in far[np.argsort(-similarity[i, far], kind="stable")[:per_image]]:
+            out.add((min(i, int(j)), max(i, int(j))))
+    return np.array(sorted(out), dtype=int).reshape(-1, 2)
 
 
 def flow_support(pairs, flows, K: np.ndarray) -> np.ndarray:
@@ -97,6 +151,11 @@ def run_flow_chain(
         if scene.images[i].shape != scene.images[0].shape:
             raise HarnessError(f"{scene.name}: images differ in size; flow methods need one image size")
     pairs = pairs_for(n, config["chain"], int(config["window"]))
+    n_window_pairs = len(pairs)
+    if config["chain"] == "graph" and int(config["loops"]) > 0:
+        loops = loop_candidates(thumbnail_similarity(scene.images), int(config["window"]), int(config["loops"]))
+        pairs = np.concatenate([pairs, loops]) if len(loops) else pairs
+    is_loop = np.arange(len(pairs)) >= n_window_pairs
     has_ref = scene.world_from_cam is not None
 
     flows, epe = [], []
@@ -129,11 +188,13 @@ def run_flow_chain(
             world_from_cam = chain_poses(anchor_pose, steps)
             registered = np.ones(n, bool)
         else:
+            prior = float(config["length_prior"]) if config["translations"] == "directions" else None
             world_from_cam, registered = pose_graph(n, pairs[ok], rel[ok], est.weights[ok], anchor=0,
-                                                    anchor_world_from_cam=anchor_pose)
+                                                    anchor_world_from_cam=anchor_pose, length_prior_weight=prior)
 
     stats: dict = {"n_pairs": int(len(pairs)), "n_pairs_failed": int((~ok).sum()),
-                   "n_pairs_dropped_support": n_dropped, **est.stats}
+                   "n_pairs_dropped_support": n_dropped, "n_loop_candidates": int(is_loop.sum()),
+                   "n_loop_edges": int((is_loop & ok).sum()), **est.stats}
     if epe:
         stats["flow_epe_mean_px"] = float(np.mean([e["epe_mean"] for e in epe]))
         stats["flow_epe_median_px"] = float(np.median([e["epe_median"] for e in epe]))
@@ -149,6 +210,9 @@ def run_flow_chain(
         rot_err[ok_raw] = np.degrees(rotation_angle_between(raw[ok_raw, :3, :3], ref_rel[ok_raw, :3, :3]))
         tdir_err[ok_raw] = translation_direction_error_deg(raw[ok_raw, :3, 3], ref_rel[ok_raw, :3, 3])
         consecutive = pairs[:, 1] == pairs[:, 0] + 1
+        if (is_loop & ok).any():
+            # the loop edges the graph used: a wrong closure shows up here as a large error
+            stats["loop_rot_err_deg_max"] = float(np.nanmax(rot_err[is_loop & ok]))
         for tag, sel in (("", ok_raw), ("_consecutive", ok_raw & consecutive)):
             if sel.any():
                 stats[f"pair_rot_err_deg_mean{tag}"] = float(np.nanmean(rot_err[sel]))

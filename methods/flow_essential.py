@@ -105,6 +105,9 @@ class FlowEssential:
     presets = {
         "default": {
             **CHAIN_DEFAULTS,
+            # graph: trust the pairs' translation directions (~1 degree) over their median-depth lengths (~10 %);
+            # held-out synthetic graph/sequential ATE 0.57 mean vs 0.65 with "vectors" (methods/transnet/README.md)
+            "translations": "directions",
             "grid_step": 6,  # correspondence grid spacing [px of the image]
             "threshold_px": 1.0,  # RANSAC inlier threshold on the epipolar error [px]
             "robust": "magsac",  # "ransac" | "magsac" (cv2.USAC_MAGSAC)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -13,6 +14,7 @@ from harness.metrics import evaluate_poses  # noqa: E402
 from harness.recording import Recorder  # noqa: E402
 from harness.registry import load_scene  # noqa: E402
 from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain  # noqa: E402
+from methods.posegraph import window_edges  # noqa: E402
 from methods.transnet.data import augment, flow_normalised  # noqa: E402
 from methods.transnet.model import TransformationNet, count_parameters  # noqa: E402
 
@@ -170,3 +172,59 @@ def test_seed_metrics_known_values():
     # ||Rz(0.1) - I||_F^2 = 8 sin^2(0.05) over 9 entries, for one of the two pairs
     assert losses["rotation_mse"] == pytest.approx(8 * np.sin(0.05) ** 2 / 18)
     assert fit_translation_scale(pred[:, :3, 3], ref[:, :3, 3]) == pytest.approx(2.0)
+
+
+def test_loop_candidates_find_the_closure_of_a_cyclic_sequence():
+    """Views that are circular shifts of one texture (a 360-degree pan): the last view looks like the first, so
+    the closing pair is a candidate; every candidate lies beyond the window and is a near neighbour on the circle."""
+    from methods.flow_chain import loop_candidates, thumbnail_similarity
+
+    rng = np.random.default_rng(0)
+    n, shift = 16, 6
+    # wrap-around blur: the texture is periodic, so view n-1 continues into view 0 seamlessly
+    noise = rng.uniform(0, 255, (48, n * shift)).astype(np.float32)
+    texture = cv2.GaussianBlur(np.tile(noise, 3), (0, 0), 8)[:, n * shift: 2 * n * shift]
+    texture = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    images = [np.repeat(np.roll(texture, -shift * k, axis=1)[:, :64, None], 3, 2) for k in range(n)]
+    sim = thumbnail_similarity(images)
+    assert np.allclose(np.diag(sim), 1.0)
+    cand = loop_candidates(sim, window=2, per_image=1)
+    assert (0, n - 1) in {tuple(p) for p in cand.tolist()}
+    assert (cand[:, 1] - cand[:, 0] > 2).all()
+    cyclic = np.minimum(cand[:, 1] - cand[:, 0], n - (cand[:, 1] - cand[:, 0]))
+    assert (cyclic <= 2).all(), cand.tolist()
+    assert loop_candidates(sim, window=2, per_image=0).shape == (0, 2)
+
+
+def test_loop_edges_shrink_the_drift_of_a_closed_orbit():
+    """run_flow_chain on a closed synthetic orbit with reference relative poses + independent noise: the loop-closure
+    candidates include the pair that closes the circle, and with them the graph's ATE is lower than with the window
+    alone (mean ratio over 6 noise draws)."""
+    scene = load_scene("synthetic-orbit", options={"n_views": 16, "seed": 3, "width": 48, "height": 36,
+                                                   "supersample": 1, "n_points": 0})
+    ratios = []
+    for draw in range(6):
+        seen: list[set] = []
+        ate = {}
+        for loops in (0, 2):
+            rng = np.random.default_rng(draw)
+
+            def estimate(pairs, flows):
+                seen.append(set(pairs))
+                rel = []
+                for i, j in pairs:
+                    ref = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j]
+                    rel.append(make_pose(ref[:3, :3] @ so3_exp(rng.normal(0, np.deg2rad(1.5), 3)),
+                                         ref[:3, 3] + rng.normal(0, 0.05 * np.linalg.norm(ref[:3, 3]), 3)))
+                return PairEstimate(np.stack(rel), np.ones(len(pairs)))
+
+            cfg = {**CHAIN_DEFAULTS, "chain": "graph", "window": 2, "loops": loops, "flow_epe": False,
+                   "flow_max_side": 48, "min_support": 0.0}  # the estimator is not the flow's: no support check
+            res = run_flow_chain(scene, Recorder(None, method="t"), cfg, estimate, StageTimer())
+            ate[loops] = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rmse"]
+            n_window = len(window_edges(16, 2))
+            assert res.stats["n_loop_candidates"] == len(seen[-1]) - n_window
+        assert (0, 15) in seen[1] and res.stats["n_loop_candidates"] > 0
+        ratios.append(ate[2] / ate[0])
+    print("ATE with loops / without, per draw:", np.round(ratios, 3).tolist())
+    assert np.mean(ratios) < 0.85, ratios  # measured mean 0.73 (without loop edges it is 1 by construction)

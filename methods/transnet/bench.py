@@ -49,7 +49,9 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
                                  "epe_px": res.stats.get("flow_epe_mean_px"),
                                  "net_ms_per_pair": res.stats.get("net_ms_per_pair"),
                                  "net_cpu_ms_per_pair": res.stats.get("net_cpu_ms_per_pair"),
-                                 "pose_s": res.time_s.get("pose"), "n_pairs": res.stats.get("n_pairs")})
+                                 "pose_s": res.time_s.get("pose"), "n_pairs": res.stats.get("n_pairs"),
+                                 "n_loop_edges": res.stats.get("n_loop_edges"),
+                                 "loop_rot_err_deg_max": res.stats.get("loop_rot_err_deg_max")})
                     print(json.dumps(rows[-1]), flush=True)
     return rows
 
