@@ -330,3 +330,127 @@ def test_recording_has_camera_steps_renders_and_curves(tmp_path):
     for entity in ["metrics/barf_rot_deg", "metrics/loss", "metrics/psnr_train", "metrics/c2f_alpha",
                    f"render/{view}/rgb", f"render/{view}/depth", "world/barf/cam_1"]:
         assert rows.get(entity, {}).get("step", 0) >= 2, entity
+
+
+# --------------------------------------------------------------------------------------------------
+# issue 5: NDC near/far from the initial poses, pose warm-up, the refine preset
+
+
+def test_bounds_from_depths_ignores_outliers():
+    from methods.nerf.bounds import bounds_from_depths
+
+    rng = np.random.default_rng(0)
+    depths = np.concatenate([rng.uniform(4.0, 20.0, 990), [1e-4] * 5, [1e6] * 5, [np.nan, -3.0]])
+    near, far = bounds_from_depths(depths, 1.0, 99.0, 0.8, 1.25)
+    # 1st / 99th percentiles of U(4, 20) lie within 0.3 of 4 and 20; 0.5 % outliers each side do not reach them
+    assert 0.8 * 3.9 < near < 0.8 * 4.4 and 1.25 * 19.6 < far < 1.25 * 20.1
+    with pytest.raises(ValueError):
+        bounds_from_depths(np.array([1.0, 2.0]))
+
+
+def test_point_depths_in_front_and_inside_only():
+    from methods.nerf.bounds import point_depths
+
+    K = intrinsics_matrix(50.0, 50.0, 49.5, 39.5)[None]
+    pose = np.eye(4)[None]
+    points = np.array([[0.0, 0.0, 3.0], [0.5, -0.5, 7.0], [0.0, 0.0, -2.0], [100.0, 0.0, 1.0], [np.nan, 0, 1]])
+    assert np.allclose(point_depths(points, pose, K, (100, 80)), [3.0, 7.0])
+    moved = np.eye(4)
+    moved[2, 3] = 1.0  # camera 1 unit forward: depths shrink by 1
+    assert np.allclose(point_depths(points[:2], moved[None], K, (100, 80)), [2.0, 6.0])
+
+
+def test_wide_baseline_pairs_take_the_farthest_camera():
+    from methods.nerf.bounds import wide_baseline_pairs
+
+    poses = np.repeat(np.eye(4)[None], 5, 0)
+    poses[:, 0, 3] = [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert wide_baseline_pairs(poses, np.ones(5, bool), 2) == [(0, 4)]
+    usable = np.array([True, True, True, False, False])
+    assert wide_baseline_pairs(poses, usable, 3) == [(0, 1), (0, 2)]  # 1: 0 and 2 tie, the first wins
+
+
+def _shifted_texture_pair(shift_px: int, size: int = 96) -> tuple[np.ndarray, np.ndarray]:
+    """Images a, b of a fronto-parallel textured plane seen by cameras at x = 0 and x = baseline: b(u) = a(u + shift)."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    big = cv2.resize(rng.uniform(0, 255, (size // 4, size // 2 + 8, 3)).astype(np.float32), (2 * size, size),
+                     interpolation=cv2.INTER_CUBIC)
+    big = np.clip(big + rng.normal(0, 12, big.shape), 0, 255).astype(np.uint8)
+    return big[:, :size].copy(), big[:, shift_px:shift_px + size].copy()
+
+
+def test_flow_points_triangulate_a_plane_at_its_depth():
+    from methods.nerf.bounds import bounds_from_depths, flow_points, point_depths
+
+    f, baseline, shift = 80.0, 0.5, 8
+    depth = f * baseline / shift  # 5.0: a point at depth Z moves by f b / Z px between the two cameras
+    a, b = _shifted_texture_pair(shift)
+    K = np.repeat(intrinsics_matrix(f, f, 47.5, 47.5)[None], 2, 0)
+    poses = np.repeat(np.eye(4)[None], 2, 0)
+    poses[1, 0, 3] = baseline
+    pts = flow_points([a, b], K, poses, np.ones(2, bool), flow_max_side=0, step=4, min_angle_deg=0.5)
+    assert len(pts) > 100
+    d = point_depths(pts, poses, K, (96, 96))
+    assert np.median(np.abs(d - depth)) < 0.05 * depth  # median within 5 % (DIS flow, ~0.4 px)
+    near, far = bounds_from_depths(d)
+    assert near < depth < far
+    # the same pair at twice the baseline: the bounds follow the poses' scale (no reference involved)
+    poses[1, 0, 3] = 2 * baseline
+    d2 = point_depths(flow_points([a, b], K, poses, np.ones(2, bool), flow_max_side=0), poses, K, (96, 96))
+    assert np.median(d2) == pytest.approx(2 * np.median(d), rel=0.02)
+
+
+def test_pose_warmup_freezes_poses_then_releases_them():
+    tr = _tiny_trainer(steps=10)
+    tr.cfg = {**tr.cfg, "pose_warmup": 0.5}
+    before = tr.current_poses()
+    for _ in range(5):
+        tr.step()
+    assert np.array_equal(before, tr.current_poses())  # 5 of 10 steps: still frozen
+    for _ in range(5):
+        tr.step()
+    moved = np.abs(tr.current_poses() - before).max(axis=(1, 2))
+    assert moved[0] == 0 and (moved[1:] > 0).all()  # the gauge camera never moves
+
+
+def _ndc_scene(n: int = 4, size: int = 24) -> Scene:
+    """A forward-facing scene: cameras on a short line in x looking along +z at a textured plane at depth 6."""
+    f = size * 1.0
+    K = intrinsics_matrix(f, f, (size - 1) / 2, (size - 1) / 2)
+    poses = np.repeat(np.eye(4)[None], n, 0)
+    poses[:, 0, 3] = np.linspace(0.0, 0.6, n)
+    uv = pixel_grid(size, size).double().numpy()
+    images = []
+    for T in poses:
+        x = (uv[:, 0] - K[0, 2]) / f * 6.0 + T[0, 3]
+        y = (uv[:, 1] - K[1, 2]) / f * 6.0
+        col = 0.5 + 0.4 * np.stack([np.sin(2.1 * x), np.cos(1.7 * y), np.sin(1.3 * (x + y))], -1)
+        images.append((col.reshape(size, size, 3) * 255).astype(np.uint8))
+    return Scene(name="tiny-plane", image_names=[f"{i}" for i in range(n)], images=images,
+                 K=np.repeat(K[None], n, 0), world_from_cam=poses, provenance=Provenance("generated", "", "exact"),
+                 bounds=np.tile([5.0, 7.0], (n, 1)))
+
+
+def test_ndc_bounds_sources_of_an_init_run(tmp_path):
+    from harness.errors import HarnessError
+
+    scene = _ndc_scene()
+    start = scene.world_from_cam * np.array([1, 1, 1, 3.0])  # the init run's own scale: 3x the reference
+    start[:, 3, 3] = 1.0
+    plane = np.column_stack([np.random.default_rng(0).uniform(-2, 2, (300, 2)), np.full(300, 18.0)])
+    np.savez(tmp_path / "pts.npz", world_from_cam=start, registered=np.ones(4, bool), K=scene.K, points=plane)
+    np.savez(tmp_path / "nopts.npz", world_from_cam=start, registered=np.ones(4, bool), K=scene.K)
+    for name in ("pts", "nopts"):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"n_images": 4}))
+    base = {**Barf.presets["refine"], **REDUCED, "max_size": 24, "space": "ndc"}
+    res = Barf({**base, "init": str(tmp_path / "pts.json")}, "cpu", 0).run(scene, NullRecorder())
+    assert res.stats["ndc_bounds_source"] == "points"
+    assert 0.7 * 18 < res.stats["ndc_near"] < 18 < res.stats["ndc_far"] < 1.3 * 18  # init's scale, not 6
+    res = Barf({**base, "init": str(tmp_path / "nopts.json")}, "cpu", 0).run(scene, NullRecorder())
+    assert res.stats["ndc_bounds_source"] == "flow" and res.stats["ndc_near"] < 18 < res.stats["ndc_far"]
+    res = Barf({**base, "init": "identity"}, "cpu", 0).run(scene, NullRecorder())
+    assert res.stats["ndc_bounds_source"] == "scene" and res.stats["ndc_near"] == pytest.approx(4.5)
+    with pytest.raises(HarnessError, match="ndc_bounds=scene"):
+        Barf({**base, "init": str(tmp_path / "pts.json"), "ndc_bounds": "scene"}, "cpu", 0).run(scene, NullRecorder())

@@ -31,8 +31,12 @@ _BASE = {
     "init_noise": 0.15,
     "space": "box",            # box (object-centric) | ndc (forward-facing)
     "bound": 1.5,              # box half-size in units where cameras are ~4 from the object centre
-    "near": 0.0,               # ndc: 0 = from scene.bounds (0.9 x min near), else this value
-    "far": 0.0,                # ndc: 0 = from scene.bounds (1.1 x max far), else this value
+    "near": 0.0,               # ndc: > 0 = this near depth (initial poses' units), 0 = from ndc_bounds
+    "far": 0.0,                # ndc: > 0 = this far depth, 0 = from ndc_bounds
+    "ndc_extent": 0.0,         # ndc: NDC x, y are divided by this (0 = auto: every training frustum inside the field)
+    "ndc_bounds": "auto",      # ndc near/far source: auto | scene (LLFF bounds) | points (the init run's) | flow
+                               # (dense flow triangulated with the initial poses); auto: scene for init=identity/
+                               # reference/noise, else points when the init run has >= 100, else flow
     "max_size": 100,           # training images are area-downsampled so that max(H, W) <= max_size
     "field": "triplane",       # triplane | grid | mlp
     "grid_resolutions": [32, 64, 128, 256],
@@ -115,8 +119,9 @@ class NerfBase:
         self.seed = int(seed)
 
     # ---------------------------------------------------------------------------------------------
-    def _initial_poses(self, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(world_from_cam_init (N, 4, 4), usable (N,) bool, K or None) for the `init` option."""
+    def _initial_poses(self, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """(world_from_cam_init (N, 4, 4), usable (N,) bool, K or None, the init run's points (M, 3) or None)
+        for the `init` option."""
         init = str(self.config["init"])
         n = scene.n_images
         if init in ("reference", "noise"):
@@ -127,9 +132,9 @@ class NerfBase:
                 from methods.nerf.poses import perturb_poses
 
                 poses = perturb_poses(poses, float(self.config["init_noise"]), np.random.default_rng(self.seed))
-            return poses, np.ones(n, bool), None
+            return poses, np.ones(n, bool), None, None
         if init == "identity":
-            return np.repeat(np.eye(4)[None], n, 0), np.ones(n, bool), None
+            return np.repeat(np.eye(4)[None], n, 0), np.ones(n, bool), None, None
         if init.endswith(".json"):
             path = Path(init)
             npz = path.with_suffix(".npz")
@@ -139,6 +144,7 @@ class NerfBase:
             try:
                 poses, reg = np.asarray(data["world_from_cam"], np.float64), np.asarray(data["registered"], bool)
                 K = np.asarray(data["K"], np.float64) if "K" in data else None
+                points = np.asarray(data["points"], np.float64).reshape(-1, 3) if "points" in data else None
             except KeyError as exc:
                 raise HarnessError(f"{npz}: missing key {exc}") from None
             if poses.shape != (n, 4, 4) or reg.shape != (n,):
@@ -147,7 +153,7 @@ class NerfBase:
                 meta = json.loads(path.read_text())
                 if meta.get("n_images", n) != n:
                     raise HarnessError(f"{path}: run had {meta.get('n_images')} images, scene has {n}")
-            return poses, reg, K
+            return poses, reg, K, points
         from harness import registry
 
         if init not in registry.METHODS:
@@ -157,7 +163,8 @@ class NerfBase:
         cls = registry.method_class(init)
         other = cls(dict(cls.presets["default"]), self.device, self.seed)
         res = other.run(scene, _NullRecorder())
-        return res.world_from_cam, res.registered.copy(), res.K
+        points = None if res.points is None else np.asarray(res.points, np.float64).reshape(-1, 3)
+        return res.world_from_cam, res.registered.copy(), res.K, points
 
     # ---------------------------------------------------------------------------------------------
     def run(self, scene, recorder) -> MethodResult:
@@ -173,7 +180,7 @@ class NerfBase:
         torch.manual_seed(self.seed)
         try:
             with timer("init"):
-                init_poses, usable, K_init = self._initial_poses(scene)
+                init_poses, usable, K_init, init_points = self._initial_poses(scene)
             n = scene.n_images
             K_scene = scene.K if K_init is None else K_init
             # held-out views (never trained on, never registered): splits test/val when the scene has them
@@ -193,8 +200,16 @@ class NerfBase:
             with timer("prepare"):
                 images, K = self._prepare_images(scene, K_scene)
                 c, s = (np.zeros(3), 1.0)
+                near_far = None
                 if cfg["space"] == "box":
                     c, s = object_frame(init_poses[train])
+                elif cfg["space"] == "ndc":
+                    near, far, source = self._ndc_bounds(scene, init_poses, train, K_scene, init_points)
+                    # units where near = 1 (BARF rescales LLFF likewise): the pose step sizes (translation
+                    # lr) then mean the same on every init, whatever its scale (sfm's, transnet's, LLFF's)
+                    s = 1.0 / near
+                    near_far = (1.0, far / near)
+                    ndc_stats = {"ndc_near": near, "ndc_far": far, "ndc_bounds_source": source}
                 norm_from_world = np.diag([s, s, s, 1.0])
                 norm_from_world[:3, 3] = -s * c
                 init_norm = norm_from_world @ np.where(np.isfinite(init_poses), init_poses, 0.0)
@@ -202,7 +217,14 @@ class NerfBase:
                 fixed = np.zeros(n, bool)
                 if bool(cfg["fix_first"]):
                     fixed[np.flatnonzero(train)[0]] = True
-                space = self._space(scene, init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], s)
+                space = self._space(init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], near_far)
+                if space.kind == "ndc":
+                    from methods.nerf.bounds import ndc_extent
+
+                    space.ndc_extent = float(cfg["ndc_extent"]) if float(cfg["ndc_extent"]) > 0 else ndc_extent(
+                        init_norm[train], K[train], images.shape[2:0:-1], init_norm[np.flatnonzero(train)[0]],
+                        *near_far)
+                    ndc_stats["ndc_extent"] = space.ndc_extent
                 pivot = None
                 if cfg["pose_pivot"] == "object" and cfg["space"] == "box":
                     # depth of the object centre (the normalised origin) along each optical axis
@@ -221,6 +243,8 @@ class NerfBase:
             est = self._to_world(poses_norm, world_from_norm, s)
             stats: dict = {"steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
+            if near_far is not None:
+                stats.update(ndc_stats)
             K_out = None
             if self.learn_focal:
                 K_small = trainer.current_K()
@@ -255,7 +279,56 @@ class NerfBase:
             imgs, K = list(scene.images), K_scene.copy()
         return np.stack(imgs).astype(np.float32) / 255.0, K
 
-    def _space(self, scene, ref_world_from_cam: np.ndarray, K: np.ndarray, hw, scale: float):
+    def _ndc_bounds(self, scene, init_poses: np.ndarray, train: np.ndarray, K_scene: np.ndarray,
+                    init_points: np.ndarray | None) -> tuple[float, float, str]:
+        """(near, far, source) in the initial poses' units for space=ndc; never from the reference depths.
+
+        --set near/far win; else `ndc_bounds`: scene (the dataset's LLFF bounds, valid in the reference frame,
+        so only for init=identity/reference/noise, BARF's protocol), points (depths of the init run's sparse
+        points in the initial cameras) or flow (dense flow on wide-baseline pairs triangulated with the initial
+        poses: any init with parallax). Percentiles with margins (bounds.bounds_from_depths).
+        """
+        from methods.nerf.bounds import bounds_from_depths, flow_points, point_depths
+
+        cfg = self.config
+        near, far = float(cfg["near"]), float(cfg["far"])
+        if near > 0 and far > 0:
+            return near, far, "config"
+        mode = str(cfg["ndc_bounds"])
+        init = str(cfg["init"])
+        own_frame = init in ("identity", "reference", "noise")
+        if mode == "auto":
+            if own_frame:
+                mode = "scene"
+            elif init_points is not None and len(init_points) >= 100:
+                mode = "points"
+            else:
+                mode = "flow"
+        if mode == "scene":
+            if scene.bounds is None:
+                raise HarnessError(f"space=ndc: scene {scene.name} has no near/far bounds; pass --set near=... far=...")
+            if not own_frame:
+                raise HarnessError(f"ndc_bounds=scene: init={init} has its own scale; use points or flow")
+            b = np.asarray(scene.bounds, dtype=np.float64)
+            lo, hi = 0.9 * float(b[:, 0].min()), 1.1 * float(b[:, 1].max())
+        elif mode in ("points", "flow"):
+            size_wh = scene.images[0].shape[1::-1]
+            if mode == "points":
+                if init_points is None or len(init_points) == 0:
+                    raise HarnessError(f"ndc_bounds=points: init={init} has no points")
+                pts = init_points
+            else:
+                pts = flow_points(scene.images, K_scene, init_poses, train)
+            try:
+                lo, hi = bounds_from_depths(point_depths(pts, init_poses, K_scene, size_wh, train))
+            except ValueError as exc:
+                raise HarnessError(f"space=ndc, ndc_bounds={mode}: {exc} (init={init}); pass --set near=... far=...") from None
+        else:
+            raise HarnessError(f"ndc_bounds={mode}: expected auto, scene, points or flow")
+        return (near if near > 0 else lo), (far if far > 0 else hi), mode
+
+    def _space(self, ref_world_from_cam: np.ndarray, K: np.ndarray, hw, near_far: tuple[float, float] | None):
+        """The trainer's Space; ndc: near_far in the normalised frame, NDC of the camera ref_world_from_cam."""
         from methods.nerf.trainer import Space
 
         cfg = self.config
@@ -263,16 +336,9 @@ class NerfBase:
             return Space("box", bound=float(cfg["bound"]))
         if cfg["space"] != "ndc":
             raise HarnessError(f"space={cfg['space']}: expected box or ndc")
-        near, far = float(cfg["near"]), float(cfg["far"])
-        if near <= 0 or far <= 0:
-            if scene.bounds is None:
-                raise HarnessError(f"space=ndc: scene {scene.name} has no near/far bounds; pass --set near=... far=...")
-            b = np.asarray(scene.bounds, dtype=np.float64)
-            near = near if near > 0 else 0.9 * float(b[:, 0].min())
-            far = far if far > 0 else 1.1 * float(b[:, 1].max())
         ref = torch.as_tensor(invert_pose(ref_world_from_cam), dtype=torch.float32)
-        return Space("ndc", near=near, far=far, ref_from_world=ref, focal=float(K[0, 0]), width=int(hw[1]),
-                     height=int(hw[0]))
+        return Space("ndc", near=near_far[0], far=near_far[1], ref_from_world=ref, focal=float(K[0, 0]),
+                     width=int(hw[1]), height=int(hw[0]))
 
     @staticmethod
     def _to_world(poses_norm: np.ndarray, world_from_norm: np.ndarray, s: float) -> np.ndarray:
@@ -371,6 +437,11 @@ _TINY = dict(max_size=100, n_rays=2048, n_samples=16, grid_resolutions=[16, 32, 
              lr_pose=2e-2, lr_pose_end=2e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False, num_threads=1)
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
                lr_pose=5e-3, lr_pose_end=1e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False)
+# refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
+# initial poses (pose_warmup), then the poses move with a small lr; every grid level open from the start (a
+# coarse-to-fine restart would blur the field that pins the poses). 200 px: at 100 px a pixel on fern is ~0.7 deg.
+_REFINE = dict(_TINY, max_size=200, grid_resolutions=[32, 64, 128, 256], steps=3000, pose_warmup=0.3,
+               c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5, c2f_start=0.1,
               c2f_end=0.5, edge_fraction=0.0)
@@ -384,6 +455,7 @@ class Barf(NerfBase):
         "tiny": _preset(**_TINY),
         "medium": _preset(**_MEDIUM),
         "paper": _preset(**_PAPER),
+        "refine": _preset(**_REFINE),
         # the smallest run that exercises everything (tests/test_all_methods.py)
         "test": _preset(**{**_TINY, "steps": 20, "n_rays": 128, "n_samples": 8, "max_size": 32,
                            "grid_resolutions": [8, 16], "log_every": 10, "render_every": 10, "progress": False}),

@@ -38,6 +38,7 @@ class Space:
     focal: float = 1.0
     width: int = 1
     height: int = 1
+    ndc_extent: float = 1.0  # ndc x, y are divided by this: > 1 widens the field past the reference frustum
 
 
 class NerfTrainer:
@@ -142,6 +143,8 @@ class NerfTrainer:
         else:
             p_ref = points @ sp.ref_from_world[:3, :3].T + sp.ref_from_world[:3, 3]
             x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
+            if sp.ndc_extent != 1.0:
+                x = torch.cat([x[..., :2] / sp.ndc_extent, x[..., 2:]], -1)
         sigma, rgb = self.field(x.reshape(-1, 3), alpha)
         sigma = sigma.view(t.shape) * hit[:, None]
         deltas = sample_deltas(t, t_far, dirs.norm(dim=-1))
