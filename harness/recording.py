@@ -267,6 +267,7 @@ class Recorder:
         self._logged_named: dict[str, set[int]] = {}
         self._match_pairs: set[tuple[int, int]] = set()
         self._views: dict[str, list[str]] = {}  # blueprint tab -> 2D view origins, in first-logged order
+        self._views3d: list[str] = []  # origins of extra 3D views (the relative-pose view), one tab
         self._used_step = False
         self._has_documents = False
         if self.path is None:
@@ -576,6 +577,52 @@ class Recorder:
 
     # --- scalars and text -----------------------------------------------------------------------
 
+    def log_relative_pose(
+        self,
+        i: int,
+        j: int,
+        est_i_from_j: np.ndarray | None,
+        ref_i_from_j: np.ndarray | None,
+        K_i: np.ndarray,
+        K_j: np.ndarray,
+        size_wh: tuple[int, int],
+    ) -> None:
+        """Log one pair's relative pose at `pair/` (current time): camera i at the origin, camera j as estimated
+        (method colour) and as the reference (grey), both in camera i's frame (OpenCV axes), plus their baselines.
+
+        est_i_from_j / ref_i_from_j: (4, 4) or None (not logged). Relative translations of flow methods are only
+        known up to scale, so the estimate is drawn with the reference's baseline length (directions compare,
+        lengths do not); without a reference it is drawn at unit length. The view is replaced at every call, so
+        scrubbing the `frame` timeline steps through the pairs.
+        """
+        if self._stream is None:
+            return
+        rr = self._rr
+        root = self._namespaced("pair")
+        ref = None if ref_i_from_j is None else np.asarray(ref_i_from_j, np.float64)
+        est = None if est_i_from_j is None else np.asarray(est_i_from_j, np.float64).copy()
+        ref_len = float(np.linalg.norm(ref[:3, 3])) if ref is not None and np.isfinite(ref).all() else 1.0
+        ref_len = ref_len if ref_len > 1e-12 else 1.0
+        if est is not None and np.isfinite(est).all():
+            t = est[:3, 3]
+            est[:3, 3] = t / max(float(np.linalg.norm(t)), 1e-12) * ref_len
+        else:
+            est = None
+        d = 0.5 * ref_len
+        self._log_camera_at(f"{root}/cam_i", np.eye(4), K_i, size_wh, d, (230, 230, 230))
+        strips, colors = [], []
+        for name, pose, color in (("ref_j", ref, GT_COLOR), ("est_j", est, method_color(self.method))):
+            if pose is None:
+                self._stream.log(f"{root}/{name}", rr.Clear(recursive=True))
+                continue
+            self._log_camera_at(f"{root}/{name}", pose, K_j, size_wh, d, color)
+            strips.append(np.stack([np.zeros(3), pose[:3, 3]]))
+            colors.append(color)
+        self._stream.log(f"{root}/baselines", rr.LineStrips3D(strips, colors=colors) if strips else rr.Clear(recursive=False))
+        if root not in self._views3d:
+            self._stream.log(root, rr.ViewCoordinates.RDF, static=True)  # camera i's axes, as `world` has
+            self._views3d.append(root)
+
     def log_scalar(self, name: str, value: float) -> None:
         """Log a scalar at `metrics/<name>` at the current time (name may contain '/': "loss/photo")."""
         if self._stream is None:
@@ -634,6 +681,8 @@ class Recorder:
         for tab, origins in self._views.items():
             views = [rrb.Spatial2DView(origin=o, name=o) for o in origins[:MAX_VIEWS_PER_TAB]]
             tabs.append(rrb.Grid(contents=views, name=tab))
+        if self._views3d:
+            tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in self._views3d], name="pair"))
         tabs.append(rrb.TextLogView(origin="log", name="log"))
         if self._has_documents:
             documents = [rrb.TextDocumentView(origin=o, name=o) for o in ("config", "summary")]

@@ -256,6 +256,10 @@ def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, 
                     if ok[e]:
                         recorder.log_scalar("pair/rot_err_deg", float(rot_err[e]))
                         recorder.log_scalar("pair/tdir_err_deg", float(tdir_err[e]))
+            if j == i + 1:
+                ref_pair = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] if has_ref else None
+                recorder.log_relative_pose(i, j, rel[e] if ok[e] else None, ref_pair, scene.K[i], scene.K[j],
+                                           sizes[j])
             recorder.log_text(msg)
         upto = registered & (np.arange(n) <= k)
         recorder.log_cameras(world_from_cam, scene.K, sizes, upto)

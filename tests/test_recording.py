@@ -289,3 +289,34 @@ def test_fern_twenty_views_size(tmp_path):
     print(f"fern {len(images)} views {w}x{h}: {size / 1e6:.2f} MB")
     assert size < 6e6
     assert read_rrd_rows(path)[f"images/{len(images) - 1}"] == {"static": 1}
+
+
+def test_relative_pose_view(tmp_path):
+    """log_relative_pose: camera i at the origin, reference and estimated camera j in its frame, the estimate drawn
+    with the reference's baseline length (its direction kept); a failed estimate clears est_j."""
+    from harness.geometry import make_pose, so3_exp
+    from rerun.chunk import RrdReader
+
+    path = tmp_path / "run.rrd"
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    ref = make_pose(so3_exp(np.array([0.0, 0.05, 0.0])), np.array([2.0, 0.0, 0.5]))
+    est = make_pose(so3_exp(np.array([0.0, 0.04, 0.0])), np.array([0.3, 0.0, 0.1]))  # another scale
+    with Recorder(path, method="transnet") as rec:
+        rec.set_frame(1)
+        rec.log_relative_pose(0, 1, est, ref, K, K, (64, 48))
+        rec.set_frame(2)
+        rec.log_relative_pose(1, 2, None, ref, K, K, (64, 48))
+    rows = read_rrd_rows(path)
+    for entity in ("pair", "pair/cam_i", "pair/ref_j", "pair/est_j", "pair/baselines"):
+        assert entity in rows, f"{entity} missing; have {sorted(rows)}"
+    assert rows["pair/ref_j"]["frame"] == 2 and rows["pair/est_j"]["frame"] == 2  # frame 2: pose, then a Clear
+    chunks = [c for c in RrdReader(path).stream() if c.entity_path == "/pair/est_j"]
+    translations = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        if "Transform3D:translation" in batch.schema.names:
+            col = batch.column(batch.schema.names.index("Transform3D:translation")).to_pylist()
+            translations += [np.asarray(v, np.float64).ravel() for v in col if v is not None]
+    (t,) = translations
+    np.testing.assert_allclose(np.linalg.norm(t), np.linalg.norm(ref[:3, 3]), rtol=1e-6)
+    np.testing.assert_allclose(t / np.linalg.norm(t), est[:3, 3] / np.linalg.norm(est[:3, 3]), atol=1e-6)
