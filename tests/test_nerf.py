@@ -454,3 +454,14 @@ def test_ndc_bounds_sources_of_an_init_run(tmp_path):
     assert res.stats["ndc_bounds_source"] == "scene" and res.stats["ndc_near"] == pytest.approx(4.5)
     with pytest.raises(HarnessError, match="ndc_bounds=scene"):
         Barf({**base, "init": str(tmp_path / "pts.json"), "ndc_bounds": "scene"}, "cpu", 0).run(scene, NullRecorder())
+
+
+def test_pose_prior_holds_poses_near_the_init():
+    moved = {}
+    for prior in (0.0, 1e4):
+        tr = _tiny_trainer(steps=8)
+        tr.cfg = {**tr.cfg, "pose_prior": prior, "lr_pose": 1e-2, "lr_pose_end": 1e-2}
+        for _ in range(8):
+            tr.step()
+        moved[prior] = float(tr.poses.xi.detach()[1:].norm(dim=-1).mean())
+    assert moved[0.0] > 0 and moved[1e4] < 0.5 * moved[0.0]

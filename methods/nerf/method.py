@@ -55,6 +55,7 @@ _BASE = {
     "lr_pose": 3e-3,
     "lr_pose_end": 1e-4,
     "pose_warmup": 0.0,        # fraction of the run before poses start to move
+    "pose_prior": 0.0,         # weight of sum(xi^2) (mean over cameras) added to the photometric MSE: keeps poses near init
     "c2f_start": 0.0,
     "c2f_end": 0.5,
     "white_background": True,
@@ -438,10 +439,14 @@ _TINY = dict(max_size=100, n_rays=2048, n_samples=16, grid_resolutions=[16, 32, 
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
                lr_pose=5e-3, lr_pose_end=1e-4, c2f_end=0.8, edge_fraction=0.5, smooth_grad=False)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
-# initial poses (pose_warmup), then the poses move with a small lr; every grid level open from the start (a
-# coarse-to-fine restart would blur the field that pins the poses). 200 px: at 100 px a pixel on fern is ~0.7 deg.
-_REFINE = dict(_TINY, max_size=200, grid_resolutions=[32, 64, 128, 256], steps=3000, pose_warmup=0.3,
-               c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5)
+# initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
+# every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
+# 200 px (at 100 px a pixel on fern is ~0.7 deg; 400 px was no better in 1500 steps), 32 samples and smooth grid
+# gradients: on synthetic-forward from sfm they lifted psnr_train at the end of the warm-up from 27.3 to 31.6 dB,
+# and the rotation error after the release went 0.13 -> 0.12 deg instead of 0.13 -> 0.62.
+_REFINE = dict(_TINY, max_size=200, grid_resolutions=[32, 64, 128, 256], n_samples=32, smooth_grad=True,
+               steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5,
+               pose_prior=10.0)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5, c2f_start=0.1,
               c2f_end=0.5, edge_fraction=0.0)

@@ -166,10 +166,18 @@ class NerfTrainer:
         target = self.images[idx, pix]
         out = self.render_rays(self.uv[pix], idx, self.poses(idx), self.intrinsics(idx), True, self.alpha())
         loss = torch.mean((out["rgb"] - target) ** 2)
+        total = loss
+        prior = float(self.cfg.get("pose_prior", 0.0))
+        if prior > 0 and self.opt_pose is not None:
+            # a Gaussian prior on the corrections (a trust region about the initial poses): along directions
+            # the images barely constrain (forward-facing: rotation against translation) the small, biased
+            # photometric gradients of an imperfect field would otherwise walk a good init away
+            xi = self.poses.xi * self.poses.free
+            total = loss + prior * xi.pow(2).sum(-1).mean()
         self.opt_field.zero_grad(set_to_none=True)
         if self.opt_pose is not None:
             self.opt_pose.zero_grad(set_to_none=True)
-        loss.backward()
+        total.backward()
         self.opt_field.step()
         # poses wait until the field holds a rough consensus (pose_warmup: fraction of the run); before
         # that the gradients of an untrained field only push the cameras around at random
