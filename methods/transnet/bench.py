@@ -20,7 +20,7 @@ import numpy as np
 
 
 def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple[int, int], kinds: list[str],
-                    methods: tuple[str, ...] = ("transnet", "flow-essential")):
+                    methods: tuple[str, ...] = ("transnet", "flow-essential"), extra: dict | None = None):
     from harness.metrics import evaluate_poses
     from harness.recording import Recorder
     from harness.registry import load_scene
@@ -37,7 +37,7 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
                 if name not in methods:
                     continue
                 for chain in ("sequential", "graph"):
-                    cfg = {"chain": chain}
+                    cfg = {"chain": chain, **(extra or {})}
                     if name == "transnet" and checkpoint:
                         cfg["checkpoint"] = checkpoint
                     res = cls(cfg, "cpu", 0).run(scene, Recorder(None, method=name))
@@ -145,12 +145,13 @@ def main() -> None:
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--skip-fern", action="store_true")
     ap.add_argument("--json", default="")
+    ap.add_argument("--config", default="{}", help='extra method config for both methods, JSON, e.g. {"window": 6}')
     args = ap.parse_args()
     t0 = time.perf_counter()
     size = tuple(int(x) for x in args.size.split("x"))
     rows = [] if args.skip_synthetic else synthetic_bench(
         args.checkpoint, [int(s) for s in args.seeds.split(",")], args.views, size, args.kinds.split(","),
-        tuple(args.methods.split(",")))
+        tuple(args.methods.split(",")), json.loads(args.config))
     if rows:
         summarise(rows)
     fern = [] if args.skip_fern else fern_seed_metrics(args.checkpoint)
