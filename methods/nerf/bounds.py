@@ -74,7 +74,8 @@ def triangulate_pair(uv_a: np.ndarray, uv_b: np.ndarray, K_a: np.ndarray, world_
     least min_angle_deg (smaller angles give depths dominated by noise)."""
     from methods.sfm.triangulation import reprojection_residuals, triangulate_linear
 
-    P = np.stack([projection_matrix(K_a, invert_pose(world_from_cam_a)), projection_matrix(K_b, invert_pose(world_from_cam_b))])
+    P = np.stack([projection_matrix(K_a, invert_pose(world_from_cam_a)),
+                  projection_matrix(K_b, invert_pose(world_from_cam_b))])
     uv = np.stack([uv_a, uv_b]).astype(np.float64)
     X = triangulate_linear(P, uv)
     ok = np.isfinite(X).all(1)

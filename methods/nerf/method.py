@@ -8,6 +8,9 @@ Initial poses (`init`):
   <method>         run that registered method (its default preset) first and refine its poses
   <path>.json      refine the poses of an earlier run: reads the .npz beside the JSON (world_from_cam,
                    registered, K). Images that run did not register are left out and stay unregistered.
+For another method's poses use preset `refine` (good init: field warm-up at frozen poses, small pose lr, prior) or
+`refine_rough` (degrees off: larger lr, coarse-to-fine); with space=ndc the near/far then come from that run's
+points or from flow triangulated with its poses (`ndc_bounds`, bounds.py), never from the reference.
 The first usable camera is held fixed (the gauge; `fix_first`). Results are in the method's own frame (the initial
 poses' frame, object-centred and rescaled internally, then mapped back).
 """
@@ -55,7 +58,7 @@ _BASE = {
     "lr_pose": 3e-3,
     "lr_pose_end": 1e-4,
     "pose_warmup": 0.0,        # fraction of the run before poses start to move
-    "pose_prior": 0.0,         # weight of sum(xi^2) (mean over cameras) added to the photometric MSE: keeps poses near init
+    "pose_prior": 0.0,         # weight of sum(xi^2) (mean over cameras) added to the MSE: holds poses near the init
     "c2f_start": 0.0,
     "c2f_end": 0.5,
     "white_background": True,
@@ -323,7 +326,8 @@ class NerfBase:
             try:
                 lo, hi = bounds_from_depths(point_depths(pts, init_poses, K_scene, size_wh, train))
             except ValueError as exc:
-                raise HarnessError(f"space=ndc, ndc_bounds={mode}: {exc} (init={init}); pass --set near=... far=...") from None
+                raise HarnessError(
+                    f"space=ndc, ndc_bounds={mode}: {exc} (init={init}); pass --set near=... far=...") from None
         else:
             raise HarnessError(f"ndc_bounds={mode}: expected auto, scene, points or flow")
         return (near if near > 0 else lo), (far if far > 0 else hi), mode
@@ -447,6 +451,9 @@ _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, grid_resolutions=[16, 32
 _REFINE = dict(_TINY, max_size=200, grid_resolutions=[32, 64, 128, 256], n_samples=32, smooth_grad=True,
                steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5,
                pose_prior=10.0)
+# refine_rough: a rough init (degrees off, e.g. transnet's chain): the refine field, a 10x larger pose lr, no prior,
+# a short warm-up and coarse-to-fine over the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).
+_REFINE_ROUGH = dict(_REFINE, lr_pose=1e-2, lr_pose_end=1e-4, pose_prior=0.0, pose_warmup=0.1, c2f_end=0.6)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5, c2f_start=0.1,
               c2f_end=0.5, edge_fraction=0.0)
@@ -461,6 +468,7 @@ class Barf(NerfBase):
         "medium": _preset(**_MEDIUM),
         "paper": _preset(**_PAPER),
         "refine": _preset(**_REFINE),
+        "refine_rough": _preset(**_REFINE_ROUGH),
         # the smallest run that exercises everything (tests/test_all_methods.py)
         "test": _preset(**{**_TINY, "steps": 20, "n_rays": 128, "n_samples": 8, "max_size": 32,
                            "grid_resolutions": [8, 16], "log_every": 10, "render_every": 10, "progress": False}),
