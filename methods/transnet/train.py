@@ -61,8 +61,8 @@ TRAIN_DEFAULTS: dict = {
 TRAIN_DEFAULTS["width"] = 12
 
 TRAIN_PRESETS: dict[str, dict] = {
-    # about 15-20 min on 2 (shared) CPU cores: ~4 min rendering 72+6 small scenes, the rest training
-    "cpu": {**TRAIN_DEFAULTS, "threads": 1},
+    # 2 CPU cores: rendering 144+6 small scenes (cached in HARNESS_CACHE after the first run), then ~5 min training
+    "cpu": {**TRAIN_DEFAULTS, "threads": 1, "train_scenes": 48, "steps": 3000},
     "gpu": {**TRAIN_DEFAULTS, "train_scenes": 80, "scene_width": 256, "scene_height": 192, "steps": 20000,
             "batch": 128, "val_every": 1000, "width": 24},
     # tests: seconds
