@@ -209,10 +209,13 @@ class NerfBase:
                     c, s = object_frame(init_poses[train])
                 elif cfg["space"] == "ndc":
                     near, far, source = self._ndc_bounds(scene, init_poses, train, K_scene, init_points)
-                    # units where near = 1 (BARF rescales LLFF likewise): the pose step sizes (translation
-                    # lr) then mean the same on every init, whatever its scale (sfm's, transnet's, LLFF's)
-                    s = 1.0 / near
-                    near_far = (1.0, far / near)
+                    # another run's poses have an arbitrary scale: work in units where near = 1 (BARF rescales
+                    # LLFF likewise), so the translation steps mean the same whatever that scale. The dataset's
+                    # own frame (identity/reference/noise) stays in its units: the tiny preset's identity runs
+                    # on fern were tuned there (near = 1 units gave 6.99 deg instead of 1.79 deg)
+                    own_frame = str(cfg["init"]) in ("identity", "reference", "noise")
+                    s = 1.0 if own_frame else 1.0 / near
+                    near_far = (near * s, far * s)
                     ndc_stats = {"ndc_near": near, "ndc_far": far, "ndc_bounds_source": source}
                 norm_from_world = np.diag([s, s, s, 1.0])
                 norm_from_world[:3, 3] = -s * c
