@@ -145,6 +145,31 @@ def average_rotations(
     return R, connected
 
 
+def _centre_problem(R: np.ndarray, edges, t_ij, weights, anchor: int, anchor_centre, extra_keep=None):
+    """The shared set-up of the centre solves: inputs as arrays, edges kept only where both rotations are finite,
+    the weight is > 0 (and `extra_keep`, (E,) bool) and the edge is connected to the anchor.
+
+    Returns (edges (E', 2), t_ij (E', 3), w_edge (E',), kept (E,) bool, anchor_centre (3,), c (N, 3) NaN but the
+    anchor, col {camera: unknown index} of the free connected cameras, empty when there is nothing to solve).
+    """
+    n = len(R)
+    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+    t_ij = np.asarray(t_ij, np.float64).reshape(-1, 3)
+    w_edge = np.ones(len(edges)) if weights is None else np.asarray(weights, np.float64)
+    anchor_centre = np.zeros(3) if anchor_centre is None else np.asarray(anchor_centre, np.float64)
+    ok_rot = np.isfinite(R).all(axis=(1, 2))
+    kept = ok_rot[edges[:, 0]] & ok_rot[edges[:, 1]] & (w_edge > 0)
+    if extra_keep is not None:
+        kept &= extra_keep
+    connected = _connected_from(n, edges[kept], anchor)
+    kept &= connected[edges[:, 0]]
+    c = np.full((n, 3), np.nan)
+    c[anchor] = anchor_centre
+    free = [k for k in range(n) if connected[k] and k != anchor]
+    col = {k: q for q, k in enumerate(free)}
+    return edges[kept], t_ij[kept], w_edge[kept], kept, anchor_centre, c, col
+
+
 def solve_translations(
     R: np.ndarray,
     edges: np.ndarray,
@@ -161,24 +186,10 @@ def solve_translations(
     IRLS with Cauchy weights of scale `robust_scale` (default: 3x the median residual of the unweighted solve).
     Cameras with NaN rotation or no edge path to the anchor get NaN centres.
     """
-    n = len(R)
-    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
-    t_ij = np.asarray(t_ij, np.float64).reshape(-1, 3)
-    w_edge = np.ones(len(edges)) if weights is None else np.asarray(weights, np.float64)
-    anchor_centre = np.zeros(3) if anchor_centre is None else np.asarray(anchor_centre, np.float64)
-    ok_rot = np.isfinite(R).all(axis=(1, 2))
-    keep = ok_rot[edges[:, 0]] & ok_rot[edges[:, 1]] & (w_edge > 0)
-    edges, t_ij, w_edge = edges[keep], t_ij[keep], w_edge[keep]
-    connected = _connected_from(n, edges, anchor)
-    keep = connected[edges[:, 0]]
-    edges, t_ij, w_edge = edges[keep], t_ij[keep], w_edge[keep]
-    c = np.full((n, 3), np.nan)
-    c[anchor] = anchor_centre
-    free = [k for k in range(n) if connected[k] and k != anchor]
-    if not free:
+    edges, t_ij, w_edge, _, anchor_centre, c, col = _centre_problem(R, edges, t_ij, weights, anchor, anchor_centre)
+    if not col:
         return c
-    col = {k: q for q, k in enumerate(free)}
-    m = len(free)
+    m = len(col)
     d = np.einsum("eab,eb->ea", R[edges[:, 0]], t_ij)  # world-frame displacement c_j - c_i
     rows, cols, vals = [], [], []
     base = np.zeros((len(edges), 3))
@@ -228,25 +239,13 @@ def solve_translations_directions(
     The weight is relative: direction residuals are in length units, so 0.02 trusts a direction about 7x more
     than a length (directions good to ~1 degree, lengths to ~10 %, as for flow-essential).
     """
-    n = len(R)
-    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
-    t_ij = np.asarray(t_ij, np.float64).reshape(-1, 3)
-    w_edge = np.ones(len(edges)) if weights is None else np.asarray(weights, np.float64)
-    anchor_centre = np.zeros(3) if anchor_centre is None else np.asarray(anchor_centre, np.float64)
-    lengths = np.linalg.norm(t_ij, axis=1)
-    ok_rot = np.isfinite(R).all(axis=(1, 2))
-    keep = ok_rot[edges[:, 0]] & ok_rot[edges[:, 1]] & (w_edge > 0) & (lengths > 1e-12)
-    edges, t_ij, w_edge, lengths = edges[keep], t_ij[keep], w_edge[keep], lengths[keep]
-    connected = _connected_from(n, edges, anchor)
-    keep = connected[edges[:, 0]]
-    edges, t_ij, w_edge, lengths = edges[keep], t_ij[keep], w_edge[keep], lengths[keep]
-    c = np.full((n, 3), np.nan)
-    c[anchor] = anchor_centre
-    free = [k for k in range(n) if connected[k] and k != anchor]
-    if not free:
+    lengths = np.linalg.norm(np.asarray(t_ij, np.float64).reshape(-1, 3), axis=1)
+    edges, t_ij, w_edge, kept, anchor_centre, c, col = _centre_problem(R, edges, t_ij, weights, anchor,
+                                                                       anchor_centre, extra_keep=lengths > 1e-12)
+    if not col:
         return c
-    col = {k: q for q, k in enumerate(free)}
-    m, E = len(free), len(edges)
+    lengths = lengths[kept]
+    m, E = len(col), len(edges)
     d = np.einsum("eab,eb->ea", R[edges[:, 0]], t_ij / lengths[:, None])
     rows, cols, vals = [], [], []
     rhs = np.zeros(3 * E + E)
