@@ -24,7 +24,8 @@ _DIS_PRESETS = {
 }
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
+def gray_image(image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) gray of an (H, W, 3) RGB or (H, W) image."""
     if image.ndim == 2:
         return np.ascontiguousarray(image, dtype=np.uint8)
     return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
@@ -52,7 +53,7 @@ def dense_flow(image_a: np.ndarray, image_b: np.ndarray, config: dict | None = N
     Deterministic: DIS and Farneback have no random state.
     """
     cfg = flow_config(config)
-    a, b = _gray(image_a), _gray(image_b)
+    a, b = gray_image(image_a), gray_image(image_b)
     if a.shape != b.shape:
         raise ValueError(f"dense_flow: images differ in size {a.shape} vs {b.shape}")
     h, w = a.shape

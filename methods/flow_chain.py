@@ -21,7 +21,7 @@ from harness.errors import HarnessError
 from harness.geometry import invert_pose, rotation_angle, rotation_angle_between
 from harness.method import MethodResult, StageTimer
 from harness.metrics import translation_direction_error_deg
-from methods.flow import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config
+from methods.flow import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config, gray_image
 from methods.posegraph import chain_poses, pose_graph, window_edges
 
 CHAIN_DEFAULTS: dict = {
@@ -92,8 +92,7 @@ def thumbnail_similarity(images: list[np.ndarray], size_wh: tuple[int, int] = (3
 
     desc = []
     for image in images:
-        gray = image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image, np.uint8), cv2.COLOR_RGB2GRAY)
-        t = cv2.resize(gray, size_wh, interpolation=cv2.INTER_AREA).astype(np.float64).ravel()
+        t = cv2.resize(gray_image(image), size_wh, interpolation=cv2.INTER_AREA).astype(np.float64).ravel()
         t -= t.mean()
         desc.append(t / max(np.linalg.norm(t), 1e-12))
     desc = np.stack(desc)
@@ -238,6 +237,7 @@ def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, 
         for e in by_frame.get(k, []):
             i, j = int(pairs[e][0]), int(pairs[e][1])
             recorder.log_flow(i, j, flows[e], image=scene.images[i])
+            ref = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] if has_ref else None
             msg = f"pair {i}->{j}: "
             if ok[e]:
                 pred = rel[e]
@@ -248,7 +248,6 @@ def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, 
             else:
                 msg += "failed"
             if has_ref:
-                ref = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j]
                 msg += (f"; ref rot {np.degrees(rotation_angle(ref[:3, :3])):.2f} deg, "
                         f"t_ij {np.array2string(ref[:3, 3], precision=3)}")
                 if j == i + 1:
@@ -257,9 +256,7 @@ def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, 
                         recorder.log_scalar("pair/rot_err_deg", float(rot_err[e]))
                         recorder.log_scalar("pair/tdir_err_deg", float(tdir_err[e]))
             if j == i + 1:
-                ref_pair = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] if has_ref else None
-                recorder.log_relative_pose(i, j, rel[e] if ok[e] else None, ref_pair, scene.K[i], scene.K[j],
-                                           sizes[j])
+                recorder.log_relative_pose(i, j, rel[e] if ok[e] else None, ref, scene.K[i], scene.K[j], sizes[j])
             recorder.log_text(msg)
         upto = registered & (np.arange(n) <= k)
         recorder.log_cameras(world_from_cam, scene.K, sizes, upto)
