@@ -172,9 +172,7 @@ class NerfBase:
 
     # ---------------------------------------------------------------------------------------------
     def run(self, scene, recorder) -> MethodResult:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-        from methods.nerf.trainer import NerfTrainer, Space, psnr_from_mse
+        from methods.nerf.trainer import NerfTrainer
 
         cfg = self.config
         timer = StageTimer()
@@ -213,8 +211,7 @@ class NerfBase:
                     # LLFF likewise), so the translation steps mean the same whatever that scale. The dataset's
                     # own frame (identity/reference/noise) stays in its units: the tiny preset's identity runs
                     # on fern were tuned there (near = 1 units gave 6.99 deg instead of 1.79 deg)
-                    own_frame = str(cfg["init"]) in ("identity", "reference", "noise")
-                    s = 1.0 if own_frame else 1.0 / near
+                    s = 1.0 if self._init_in_dataset_frame() else 1.0 / near
                     near_far = (near * s, far * s)
                     ndc_stats = {"ndc_near": near, "ndc_far": far, "ndc_bounds_source": source}
                 norm_from_world = np.diag([s, s, s, 1.0])
@@ -286,6 +283,11 @@ class NerfBase:
             imgs, K = list(scene.images), K_scene.copy()
         return np.stack(imgs).astype(np.float32) / 255.0, K
 
+    def _init_in_dataset_frame(self) -> bool:
+        """True when the initial poses are in the dataset's own frame and units (identity, reference, noise),
+        False for another run's poses (arbitrary frame and scale)."""
+        return str(self.config["init"]) in ("identity", "reference", "noise")
+
     def _ndc_bounds(self, scene, init_poses: np.ndarray, train: np.ndarray, K_scene: np.ndarray,
                     init_points: np.ndarray | None) -> tuple[float, float, str]:
         """(near, far, source) in the initial poses' units for space=ndc; never from the reference depths.
@@ -303,7 +305,7 @@ class NerfBase:
             return near, far, "config"
         mode = str(cfg["ndc_bounds"])
         init = str(cfg["init"])
-        own_frame = init in ("identity", "reference", "noise")
+        own_frame = self._init_in_dataset_frame()
         if mode == "auto":
             if own_frame:
                 mode = "scene"
