@@ -17,9 +17,9 @@ import numpy as np
 
 from datasets.common import evenly_spaced, option_bool, option_int, require_dir, require_file
 from datasets.imageio import IMAGE_SUFFIXES, float_to_uint8, read_image_rgba
-from harness.errors import HarnessError
-from harness.geometry import intrinsics_matrix, world_from_cam_from_opengl
-from harness.scene import Provenance, Scene
+from harness.core.errors import HarnessError
+from harness.core.geometry import intrinsics_matrix, world_from_cam_from_opengl
+from harness.core.scene import Provenance, Scene
 
 SPLITS = ("train", "val", "test")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 

@@ -17,9 +17,9 @@ import numpy as np
 
 from datasets.common import evenly_spaced, image_folders, option_int, require_dir, require_file
 from datasets.imageio import list_images, read_image
-from harness.errors import HarnessError
-from harness.geometry import intrinsics_matrix, world_from_cam_from_llff
-from harness.scene import Provenance, Scene
+from harness.core.errors import HarnessError
+from harness.core.geometry import intrinsics_matrix, world_from_cam_from_llff
+from harness.core.scene import Provenance, Scene
 
 
 def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray]:

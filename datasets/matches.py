@@ -16,8 +16,8 @@ import numpy as np
 
 from datasets.common import read_numbers, require_dir, require_file
 from datasets.imageio import IMAGE_SUFFIXES, read_image
-from harness.errors import HarnessError
-from harness.scene import PairMatches, Provenance, Scene
+from harness.core.errors import HarnessError
+from harness.core.scene import PairMatches, Provenance, Scene
 
 _HEADER = re.compile(r"^\s*nFeatures\s*:\s*\d+\s*$", re.IGNORECASE)
 

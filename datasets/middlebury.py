@@ -13,9 +13,9 @@ import numpy as np
 
 from datasets.common import require_dir
 from datasets.imageio import read_image
-from harness.errors import HarnessError
-from harness.geometry import is_rotation, project_rotation, world_from_cam_from_cam_from_world
-from harness.scene import Provenance, Scene
+from harness.core.errors import HarnessError
+from harness.core.geometry import is_rotation, project_rotation, world_from_cam_from_cam_from_world
+from harness.core.scene import Provenance, Scene
 
 
 def find_par_file(folder: Path) -> Path:

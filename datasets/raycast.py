@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness.geometry import invert_pose
+from harness.core.geometry import invert_pose
 
 _T_MIN = 1e-6  # ignore hits at the ray origin (z-depth units)
 

@@ -18,9 +18,9 @@ import numpy as np
 
 from datasets.common import image_folders, option_int, read_numbers, require_dir
 from datasets.imageio import list_images, read_image
-from harness.errors import HarnessError
-from harness.geometry import is_rotation, project_rotation, scale_intrinsics, world_from_cam_from_strecha
-from harness.scene import Provenance, Scene
+from harness.core.errors import HarnessError
+from harness.core.geometry import is_rotation, project_rotation, scale_intrinsics, world_from_cam_from_strecha
+from harness.core.scene import Provenance, Scene
 
 # A K file is "consistent" with the scaled .camera K when every entry agrees to this many pixels.
 K_FILE_TOLERANCE_PX = 0.05

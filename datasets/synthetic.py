@@ -28,10 +28,10 @@ import numpy as np
 
 from datasets.raycast import (Box, Sphere, TextureAtlas, cast_rays, flow_from_depth, image_rect, pixel_grid,
                               rows_times, surface_coordinates)
-from harness.atomic import atomic_write_npz
-from harness.errors import HarnessError
-from harness.geometry import intrinsics_matrix, look_at, scale_intrinsics, so3_exp
-from harness.scene import Provenance, Scene
+from harness.core.atomic import atomic_write_npz
+from harness.core.errors import HarnessError
+from harness.core.geometry import intrinsics_matrix, look_at, scale_intrinsics, so3_exp
+from harness.core.scene import Provenance, Scene
 
 # Bump when the rendered output for the same options changes (invalidates caches).
 GENERATOR_VERSION = 3
@@ -429,7 +429,7 @@ def cache_key(trajectory: str, options: dict) -> str:
 
 
 def _coerce_options(trajectory: str, given: dict) -> dict:
-    from harness.config import coerce
+    from harness.app.config import coerce
 
     if trajectory not in TRAJECTORIES:
         raise HarnessError(f"synthetic: unknown trajectory '{trajectory}'; choose one of {', '.join(TRAJECTORIES)}")

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.geometry import invert_pose, make_pose
-from harness.method import MethodResult, StageTimer
+from harness.core.geometry import invert_pose, make_pose
+from harness.core.method import MethodResult, StageTimer
 
 # COLMAP pixel (0.5, 0.5) is the centre of the top-left pixel; the harness puts it at (0, 0).
 COLMAP_PIXEL_OFFSET = 0.5

@@ -17,10 +17,10 @@ from typing import Callable
 
 import numpy as np
 
-from harness.errors import HarnessError
-from harness.geometry import invert_pose, rotation_angle, rotation_angle_between
-from harness.method import MethodResult, StageTimer
-from harness.metrics import translation_direction_error_deg
+from harness.core.errors import HarnessError
+from harness.core.geometry import invert_pose, rotation_angle, rotation_angle_between
+from harness.core.method import MethodResult, StageTimer
+from harness.core.metrics import translation_direction_error_deg
 from methods.flow import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config, gray_image
 from methods.posegraph import chain_poses, pose_graph, window_edges
 

@@ -26,9 +26,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from harness.errors import HarnessError
-from harness.geometry import hat, make_pose
-from harness.method import MethodResult, StageTimer
+from harness.core.errors import HarnessError
+from harness.core.geometry import hat, make_pose
+from harness.core.method import MethodResult, StageTimer
 from methods.flow import flow_correspondences
 from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
 

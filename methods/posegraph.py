@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from harness.geometry import make_pose, project_rotation, so3_exp, so3_log
+from harness.core.geometry import make_pose, project_rotation, so3_exp, so3_log
 
 
 def chain_poses(anchor_world_from_cam: np.ndarray, i_from_j_steps: np.ndarray) -> np.ndarray:

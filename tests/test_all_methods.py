@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from harness import registry, runner
+from harness.app import registry, runner
 
 
 @pytest.mark.parametrize("method", sorted(registry.METHODS))

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from harness import registry, runner
-from harness.cli import main
-from harness.config import coerce, parse_overrides, resolve_method_config
-from harness.errors import HarnessError
-from harness.method import MethodResult
-from harness.tables import load_results, markdown_table
+from harness.app import registry, runner
+from harness.app.cli import main
+from harness.app.config import coerce, parse_overrides, resolve_method_config
+from harness.core.errors import HarnessError
+from harness.core.method import MethodResult
+from harness.app.tables import load_results, markdown_table
 
 TINY = ["--set", "dataset.n_views=6", "--set", "dataset.width=160", "--set", "dataset.height=120"]
 
@@ -36,7 +36,7 @@ def test_help_does_not_import_heavy_modules():
     import subprocess
     import sys
 
-    code = "import sys, harness.cli, harness.registry; print(','.join(m for m in ('torch','pycolmap','cv2','rerun') if m in sys.modules))"
+    code = "import sys, harness.app.cli, harness.app.registry; print(','.join(m for m in ('torch','pycolmap','cv2','rerun') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == ""
 
@@ -118,7 +118,7 @@ class _ReferenceMethod:
             raise KeyboardInterrupt
         if self.config["fail"]:
             raise FloatingPointError("solver diverged\nsecond line")
-        from harness.geometry import apply_sim3_to_poses, so3_exp
+        from harness.core.geometry import apply_sim3_to_poses, so3_exp
 
         est = apply_sim3_to_poses(scene.world_from_cam, so3_exp(np.array([0.1, 0.2, 0.3])), np.array([1.0, 2, 3]), 2.5)
         registered = np.ones(scene.n_images, bool)

@@ -7,15 +7,15 @@ import pytest
 
 from datasets.llff import load as load_llff
 from datasets.strecha import load as load_strecha
-from harness.geometry import (
+from harness.core.geometry import (
     intrinsics_matrix,
     invert_pose,
     make_pose,
     so3_exp,
     world_from_cam_from_cam_from_world,
 )
-from harness.metrics import evaluate_poses, relative_rotation_errors
-from harness.scene import Provenance, Scene
+from harness.core.metrics import evaluate_poses, relative_rotation_errors
+from harness.core.scene import Provenance, Scene
 from tests.conftest import require_data
 
 pycolmap = pytest.importorskip("pycolmap")
@@ -78,7 +78,7 @@ def synthetic_scene() -> Scene:
 
 
 def _recorder(tmp_path, method: str):
-    from harness.recording import Recorder
+    from harness.app.recording import Recorder
 
     return Recorder(tmp_path / f"{method}.rrd", method=method)
 

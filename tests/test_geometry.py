@@ -1,4 +1,4 @@
-"""harness.geometry: Lie groups, quaternions, Umeyama, conventions, epipolar geometry (known answers)."""
+"""harness.core.geometry: Lie groups, quaternions, Umeyama, conventions, epipolar geometry (known answers)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from harness import geometry as g
+from harness.core import geometry as g
 
 
 def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:

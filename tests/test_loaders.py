@@ -19,9 +19,9 @@ import pytest
 
 from datasets import blender, llff, matches, middlebury, strecha
 from datasets.imageio import list_images, read_image
-from harness.compat import check_datasets_package
-from harness.errors import HarnessError
-from harness.geometry import (
+from harness.app.compat import check_datasets_package
+from harness.core.errors import HarnessError
+from harness.core.geometry import (
     camera_centres,
     fundamental_from_poses,
     invert_pose,
@@ -29,7 +29,7 @@ from harness.geometry import (
     scale_intrinsics,
     symmetric_epipolar_distance,
 )
-from harness.registry import load_scene
+from harness.app.registry import load_scene
 from tests.conftest import require_data
 
 FERN = "nerf_llff_data/fern"

@@ -1,4 +1,4 @@
-"""harness.metrics: evo as the oracle for ATE/rotation/RPE, known answers for the rest."""
+"""harness.core.metrics: evo as the oracle for ATE/rotation/RPE, known answers for the rest."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import warnings
 import numpy as np
 import pytest
 
-from harness import geometry as g
-from harness import metrics as m
+from harness.core import geometry as g
+from harness.core import metrics as m
 from tests.conftest import require_data
 
 evo_traj = pytest.importorskip("evo.core.trajectory")

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from harness.geometry import invert_pose, intrinsics_matrix, look_at, project, se3_exp as se3_exp_np
-from harness.metrics import barf_errors
-from harness.scene import Provenance, Scene
+from harness.core.geometry import invert_pose, intrinsics_matrix, look_at, project, se3_exp as se3_exp_np
+from harness.core.metrics import barf_errors
+from harness.core.scene import Provenance, Scene
 from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
 from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
 from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
@@ -265,7 +265,7 @@ def test_init_from_results_json_and_holdout(tmp_path):
 
 
 def test_bad_init_is_one_line_error(tmp_path):
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
 
     cfg = {**Barf.presets["default"], **REDUCED, "init": str(tmp_path / "missing.json")}
     with pytest.raises(HarnessError, match="not found"):
@@ -318,7 +318,7 @@ def test_fix_first_pins_the_first_training_camera(monkeypatch):
 
 
 def test_recording_has_camera_steps_renders_and_curves(tmp_path):
-    from harness.recording import Recorder, read_rrd_rows
+    from harness.app.recording import Recorder, read_rrd_rows
 
     scene = tiny_scene(n=4)
     cfg = {**Barf.presets["default"], **REDUCED, "init": "noise", "render_every": 10}
@@ -434,7 +434,7 @@ def _ndc_scene(n: int = 4, size: int = 24) -> Scene:
 
 
 def test_ndc_bounds_sources_of_an_init_run(tmp_path):
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
 
     scene = _ndc_scene()
     start = scene.world_from_cam * np.array([1, 1, 1, 3.0])  # the init run's own scale: 3x the reference

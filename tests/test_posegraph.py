@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness.geometry import invert_pose, make_pose, rotation_angle_between, so3_exp
+from harness.core.geometry import invert_pose, make_pose, rotation_angle_between, so3_exp
 from methods.posegraph import average_rotations, chain_poses, pose_graph, solve_translations, window_edges
 
 

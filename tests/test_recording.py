@@ -12,14 +12,14 @@ import pytest
 
 rr = pytest.importorskip("rerun")
 
-from harness.geometry import intrinsics_matrix, look_at  # noqa: E402
-from harness.recording import (  # noqa: E402
+from harness.core.geometry import intrinsics_matrix, look_at  # noqa: E402
+from harness.app.recording import (  # noqa: E402
     Recorder,
     flow_to_rgb,
     read_rrd_rows,
     repair_rrd,
 )
-from harness.scene import Provenance, Scene  # noqa: E402
+from harness.core.scene import Provenance, Scene  # noqa: E402
 
 PROJECT = Path(__file__).resolve().parents[1]
 
@@ -176,7 +176,7 @@ def test_none_path_is_a_no_op(tmp_path):
     assert list(tmp_path.iterdir()) == []
     # ...and it never imports the SDK (or OpenCV), so it costs nothing.
     script = (
-        "import sys, numpy as np; from harness.recording import Recorder; r = Recorder(None, method='m'); "
+        "import sys, numpy as np; from harness.app.recording import Recorder; r = Recorder(None, method='m'); "
         "r.set_step(1); r.log_scalar('a', 1); r.log_flow(0, 1, np.zeros((4, 4, 2))); r.close(); "
         "print('rerun' in sys.modules, 'cv2' in sys.modules)"
     )
@@ -196,7 +196,7 @@ def test_flushed_file_is_readable_before_close(tmp_path):
         f"""
         import os, numpy as np, rerun as rr
         rr.set_strict_mode(True)
-        from harness.recording import Recorder
+        from harness.app.recording import Recorder
         rec = Recorder({str(path)!r}, method="m")
         for s in range(5):
             rec.set_step(s)
@@ -294,7 +294,7 @@ def test_fern_twenty_views_size(tmp_path):
 def test_relative_pose_view(tmp_path):
     """log_relative_pose: camera i at the origin, reference and estimated camera j in its frame, the estimate drawn
     with the reference's baseline length (its direction kept); a failed estimate clears est_j."""
-    from harness.geometry import make_pose, so3_exp
+    from harness.core.geometry import make_pose, so3_exp
     from rerun.chunk import RrdReader
 
     path = tmp_path / "run.rrd"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harness.geometry import (
+from harness.core.geometry import (
     fundamental_from_poses, intrinsics_matrix, invert_pose, look_at, project, relative_pose,
     rotation_angle_between, so3_exp, make_pose,
 )

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harness.geometry import intrinsics_matrix, invert_pose, look_at, project
-from harness.metrics import evaluate_poses
-from harness.scene import PairMatches, Provenance, Scene
+from harness.core.geometry import intrinsics_matrix, invert_pose, look_at, project
+from harness.core.metrics import evaluate_poses
+from harness.core.scene import PairMatches, Provenance, Scene
 from methods.sfm.method import SfM
 from tests.conftest import require_data
 
@@ -86,7 +86,7 @@ def test_sfm_unregistrable_view_is_reported_not_raised():
 
 
 def test_sfm_synthetic_forward_reduced():
-    from harness.registry import load_scene
+    from harness.app.registry import load_scene
 
     scene = load_scene("synthetic-forward", options={"n_views": 8, "width": 320, "height": 240})
     res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
@@ -99,7 +99,7 @@ def test_sfm_synthetic_forward_reduced():
 
 
 def _mean_relative_rotation_error_deg(est, ref):
-    from harness.geometry import rotation_angle_between
+    from harness.core.geometry import rotation_angle_between
 
     errs = []
     for i in range(len(est)):
@@ -112,7 +112,7 @@ def _mean_relative_rotation_error_deg(est, ref):
 
 @pytest.mark.real_data
 def test_sfm_unityhall_registers_all_views():
-    from harness.registry import load_scene
+    from harness.app.registry import load_scene
 
     root = require_data("rbe549/unityhall").parent.parent
     scene = load_scene("unityhall", root)
@@ -122,7 +122,7 @@ def test_sfm_unityhall_registers_all_views():
 
 
 def test_sfm_recording_layout(tmp_path):
-    from harness.recording import Recorder, read_rrd_rows
+    from harness.app.recording import Recorder, read_rrd_rows
 
     scene = _matches_scene(n_views=4, noise=0.5, outlier_frac=0.2, seed=3, n_points=300)
     path = tmp_path / "sfm.rrd"
@@ -143,7 +143,7 @@ def test_sfm_recording_layout(tmp_path):
 
 def test_threaded_matching_and_verification_equal_sequential():
     """Threads only change the speed: matches, inlier masks and F are identical for 1 and 2 workers."""
-    from harness.registry import load_scene
+    from harness.app.registry import load_scene
     from methods.sfm.features import Correspondences, match_all_pairs, sift_features, verify_all
 
     scene = load_scene("synthetic-orbit", options={"n_views": 5, "width": 256, "height": 192})

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from datasets import raycast, synthetic
-from harness.config import resolve_loader_options
-from harness.errors import HarnessError
-from harness.geometry import (
+from harness.app.config import resolve_loader_options
+from harness.core.errors import HarnessError
+from harness.core.geometry import (
     fundamental_from_poses,
     intrinsics_matrix,
     invert_pose,

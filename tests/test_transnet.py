@@ -8,11 +8,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from harness.geometry import invert_pose, is_rotation, make_pose, so3_exp  # noqa: E402
-from harness.method import StageTimer  # noqa: E402
-from harness.metrics import evaluate_poses  # noqa: E402
-from harness.recording import Recorder  # noqa: E402
-from harness.registry import load_scene  # noqa: E402
+from harness.core.geometry import invert_pose, is_rotation, make_pose, so3_exp  # noqa: E402
+from harness.core.method import StageTimer  # noqa: E402
+from harness.core.metrics import evaluate_poses  # noqa: E402
+from harness.app.recording import Recorder  # noqa: E402
+from harness.app.registry import load_scene  # noqa: E402
 from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain  # noqa: E402
 from methods.posegraph import window_edges  # noqa: E402
 from methods.transnet.data import augment, flow_normalised  # noqa: E402
@@ -37,7 +37,7 @@ def test_model_shapes_and_ranges(rot_repr):
     if rot_repr == "6d":
         assert is_rotation(out["R"].detach().double().numpy(), atol=1e-5)
     else:  # initialised at (tanh(2/T) x) identity: the projection is exactly the identity
-        from harness.geometry import project_rotation
+        from harness.core.geometry import project_rotation
 
         assert np.allclose(project_rotation(out["R"].detach().double().numpy()), np.eye(3), atol=1e-5)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness.geometry import camera_centres, invert_pose, project, projection_matrix
+from harness.core.geometry import camera_centres, invert_pose, project, projection_matrix
 
 
 def point_depths(points: np.ndarray, world_from_cam: np.ndarray, K: np.ndarray, size_wh: tuple[int, int],

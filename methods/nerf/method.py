@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 import torch
 
-from harness.errors import HarnessError
-from harness.geometry import apply_sim3_to_poses, invert_pose, scale_intrinsics
-from harness.method import MethodResult, StageTimer
+from harness.core.errors import HarnessError
+from harness.core.geometry import apply_sim3_to_poses, invert_pose, scale_intrinsics
+from harness.core.method import MethodResult, StageTimer
 
 _BASE = {
     "init": "identity",
@@ -158,7 +158,7 @@ class NerfBase:
                 if meta.get("n_images", n) != n:
                     raise HarnessError(f"{path}: run had {meta.get('n_images')} images, scene has {n}")
             return poses, reg, K, points
-        from harness import registry
+        from harness.app import registry
 
         if init not in registry.METHODS:
             raise HarnessError(
@@ -359,7 +359,7 @@ class NerfBase:
     def _train(self, trainer, scene, recorder, train, view, norm_from_world, timer) -> dict:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        from harness.metrics import barf_errors
+        from harness.core.metrics import barf_errors
         from methods.nerf.trainer import psnr_from_mse
 
         cfg = self.config
@@ -420,7 +420,7 @@ class NerfBase:
     def _psnr_test(self, trainer, scene, est, train, holdout, norm_from_world, s) -> dict:
         """PSNR on held-out views: reference poses mapped into our frame by BARF's Procrustes alignment of the
         training cameras, then `test_pose_steps` of photometric pose refinement with the field frozen."""
-        from harness.metrics import barf_alignment
+        from harness.core.metrics import barf_alignment
         from methods.nerf.trainer import psnr_from_mse
 
         idx = np.flatnonzero(holdout)

@@ -1,7 +1,7 @@
 """Learned se(3) pose corrections in torch, and the initial-pose protocols (noise, identity).
 
 Convention: poses are `world_from_cam` (..., 4, 4), OpenCV camera axes. A correction xi = [rho, omega]
-(6,) (same order as harness.geometry.se3_exp) acts in the camera frame (right-multiplied):
+(6,) (same order as harness.core.geometry.se3_exp) acts in the camera frame (right-multiplied):
 
     world_from_cam = world_from_cam_init @ se3_exp(xi)
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from harness.geometry import se3_exp as se3_exp_np
+from harness.core.geometry import se3_exp as se3_exp_np
 
 
 def hat_torch(v: torch.Tensor) -> torch.Tensor:
@@ -45,7 +45,7 @@ def _taylor_coeffs(theta: torch.Tensor):
 
 
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
-    """Twists (..., 6) [rho, omega] -> rigid transforms (..., 4, 4); equals harness.geometry.se3_exp."""
+    """Twists (..., 6) [rho, omega] -> rigid transforms (..., 4, 4); equals harness.core.geometry.se3_exp."""
     rho, omega = xi[..., :3], xi[..., 3:]
     theta = omega.norm(dim=-1, keepdim=True)[..., None]  # (..., 1, 1)
     W = hat_torch(omega)

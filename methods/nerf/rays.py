@@ -1,7 +1,7 @@
 """Camera rays and samples along them, pure torch (no I/O).
 
 Convention: poses are `world_from_cam` (..., 4, 4) with OpenCV camera axes (x right, y down, z forward);
-K (3, 3) in pixels with the pixel-centre convention of harness.geometry (pixel (0, 0) is centred at
+K (3, 3) in pixels with the pixel-centre convention of harness.core.geometry (pixel (0, 0) is centred at
 uv = (0, 0)). Ray directions are returned *unnormalised* with unit depth along the camera's z axis, so a
 sample at parameter t lies at depth t in its camera: `point = origin + t * direction`.
 """

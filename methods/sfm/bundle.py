@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
-from harness.geometry import _so3_left_jacobian, hat, make_pose, so3_exp
+from harness.core.geometry import _so3_left_jacobian, hat, make_pose, so3_exp
 
 
 @dataclass

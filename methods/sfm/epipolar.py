@@ -2,7 +2,7 @@
 E from F, the four (R, C) candidates and the cheirality check.
 
 Conventions: pixel coordinates uv (N, 2), pixel-centre convention. F satisfies
-[u_b, v_b, 1] F [u_a, v_a, 1]^T = 0 (as `harness.geometry.fundamental_from_poses`). Relative poses are
+[u_b, v_b, 1] F [u_a, v_a, 1]^T = 0 (as `harness.core.geometry.fundamental_from_poses`). Relative poses are
 `b_from_a` (camera a at the origin): x_b = R x_a + t with t = -R C, C the centre of camera b in a's frame.
 
 Seed notes (shared/seeds 001, 002), corrected here:
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness.geometry import hat, make_pose
+from harness.core.geometry import hat, make_pose
 from methods.sfm.errors import DegenerateError
 from methods.sfm.ransac import ransac
 

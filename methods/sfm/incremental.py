@@ -14,7 +14,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from harness.geometry import invert_pose
+from harness.core.geometry import invert_pose
 from methods.sfm.bundle import bundle_adjust, bundle_adjust_schur
 from methods.sfm.epipolar import disambiguate_pose, essential_from_fundamental
 from methods.sfm.errors import DegenerateError

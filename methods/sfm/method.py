@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness.geometry import invert_pose
-from harness.method import MethodResult, StageTimer
+from harness.core.geometry import invert_pose
+from harness.core.method import MethodResult, StageTimer
 from methods.sfm.features import (
     correspondences_from_scene_matches, match_all_pairs, sift_features, verify_all,
 )
@@ -98,7 +98,7 @@ class SfM:
     def _run(self, scene, recorder=None) -> MethodResult:
         import cv2
 
-        from harness.errors import HarnessError
+        from harness.core.errors import HarnessError
 
         cfg = self.config
         cv2.setRNGSeed(self.seed)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from harness.geometry import make_pose, project_rotation, quat_wxyz_from_rotation, rotation_from_quat_wxyz
+from harness.core.geometry import make_pose, project_rotation, quat_wxyz_from_rotation, rotation_from_quat_wxyz
 from methods.sfm.errors import DegenerateError
 from methods.sfm.ransac import ransac
 

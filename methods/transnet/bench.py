@@ -21,9 +21,9 @@ import numpy as np
 
 def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple[int, int], kinds: list[str],
                     methods: tuple[str, ...] = ("transnet", "flow-essential"), extra: dict | None = None):
-    from harness.metrics import evaluate_poses
-    from harness.recording import Recorder
-    from harness.registry import load_scene
+    from harness.core.metrics import evaluate_poses
+    from harness.app.recording import Recorder
+    from harness.app.registry import load_scene
     from methods.flow_essential import FlowEssential
     from methods.transnet.method import TransNet
 
@@ -57,8 +57,8 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
 
 
 def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
-    from harness.errors import HarnessError
-    from harness.registry import load_scene
+    from harness.core.errors import HarnessError
+    from harness.app.registry import load_scene
     from methods.flow import dense_flow, flow_config
     from methods.flow_essential import relative_pose_from_flow
     from methods.transnet.method import DEFAULT_CHECKPOINT, predict_relative_poses

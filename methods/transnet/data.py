@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from harness.geometry import invert_pose, make_pose, scale_intrinsics, so3_exp
+from harness.core.geometry import invert_pose, make_pose, scale_intrinsics, so3_exp
 from methods.flow import dense_flow, resize_flow
 
 AUG_DEFAULTS: dict = {

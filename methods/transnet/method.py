@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.errors import HarnessError
-from harness.geometry import make_pose, project_rotation
-from harness.method import MethodResult, StageTimer
+from harness.core.errors import HarnessError
+from harness.core.geometry import make_pose, project_rotation
+from harness.core.method import MethodResult, StageTimer
 from methods.flow import resize_flow
 from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
 

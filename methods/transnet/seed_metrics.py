@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness.geometry import invert_pose
+from harness.core.geometry import invert_pose
 
 
 def seed_normalised_poses(world_from_cam: np.ndarray) -> np.ndarray:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.atomic import atomic_write_bytes, atomic_write_json
+from harness.core.atomic import atomic_write_bytes, atomic_write_json
 from methods.flow import FLOW_DEFAULTS
 from methods.transnet.data import AUG_DEFAULTS, PairPool, batch_arrays, build_pool
 from methods.transnet.model import MODEL_DEFAULTS
@@ -127,8 +127,8 @@ def evaluate_pool(model, pool: PairPool, cfg: dict, device: str, batch: int = 25
     """Validation metrics on a pool (no augmentation): loss, rotation error [deg], translation direction [deg]."""
     import torch
 
-    from harness.geometry import project_rotation, rotation_angle_between
-    from harness.metrics import translation_direction_error_deg
+    from harness.core.geometry import project_rotation, rotation_angle_between
+    from harness.core.metrics import translation_direction_error_deg
 
     model.eval()
     losses, rot_err, tdir = [], [], []
@@ -149,7 +149,7 @@ def evaluate_pool(model, pool: PairPool, cfg: dict, device: str, batch: int = 25
 
 
 def _load_scene_fn():
-    from harness.registry import load_scene
+    from harness.app.registry import load_scene
 
     return load_scene
 
@@ -158,11 +158,11 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
     """Train TransformationNet; returns the checkpoint path (out_dir / "transnet.pt").
 
     config: TRAIN_PRESETS entry merged with user overrides (unknown keys are rejected by the caller).
-    recorder: harness.recording.Recorder (or one with path None); curves along `step`.
+    recorder: harness.app.recording.Recorder (or one with path None); curves along `step`.
     """
     import torch
 
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
     from methods.transnet.model import TransformationNet, count_parameters
 
     cfg = {**TRAIN_DEFAULTS, **config}
@@ -242,7 +242,7 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
                               f"rot {val['rot_err_deg_median']:.2f} deg tdir {val['tdir_err_deg_median']:.1f} deg")
     t_train = time.perf_counter() - t1
 
-    from harness.runner import versions
+    from harness.app.runner import versions
 
     model = model.cpu().eval()
     provenance = {

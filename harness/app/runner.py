@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import registry
-from harness.atomic import atomic_write_json, atomic_write_npz
-from harness.config import resolve_method_config, split_overrides
-from harness.errors import HarnessError
-from harness.method import MethodResult
+from harness.app import registry
+from harness.core.atomic import atomic_write_json, atomic_write_npz
+from harness.app.config import resolve_method_config, split_overrides
+from harness.core.errors import HarnessError
+from harness.core.method import MethodResult
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _PACKAGES = ["numpy", "scipy", "opencv-python-headless", "torch", "kornia", "pycolmap", "rerun-sdk", "evo"]
 
 
@@ -140,7 +140,7 @@ def run(req: RunRequest) -> dict:
     scene = registry.load_scene(req.dataset, req.data_root, dataset_over)
     t_load = time.perf_counter() - t0
 
-    from harness.recording import Recorder
+    from harness.app.recording import Recorder
 
     run_id = req.run_id or f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')}-s{req.seed}-{os.getpid()}"
     run_dir = Path(req.out_dir) / safe_name(req.dataset) / req.method
@@ -193,7 +193,7 @@ def run(req: RunRequest) -> dict:
     results["registered"] = [bool(r) for r in result.registered]
     results["stats"] = {k: (_finite_or_none(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
                         for k, v in result.stats.items()}
-    from harness.metrics import evaluate_poses
+    from harness.core.metrics import evaluate_poses
 
     # every metric key is present; null where the scene has no reference poses or the run did not finish
     reference = scene.world_from_cam if results["status"] == "ok" else None
@@ -227,8 +227,8 @@ def run(req: RunRequest) -> dict:
 
 def _log_aligned(recorder, scene, result: MethodResult, method: str) -> None:
     """Log the final estimate Sim(3)-aligned to the reference, so it overlays the reference cameras."""
-    from harness.geometry import apply_sim3_to_poses
-    from harness.metrics import align_sim3
+    from harness.core.geometry import apply_sim3_to_poses
+    from harness.core.metrics import align_sim3
 
     if result.registered.sum() < 3:
         return

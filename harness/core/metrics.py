@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness.geometry import (
+from harness.core.geometry import (
     apply_sim3_to_poses,
     camera_centres,
     invert_pose,
@@ -78,7 +78,7 @@ def align_sim3(
 
     est_world_from_cam, ref_world_from_cam: (N, 4, 4); registered: (N,) bool (None: rows with finite poses).
     `with_scale=False` fits SE(3) (s = 1). Needs >= 3 registered images (ValueError otherwise); apply the
-    result with `harness.geometry.apply_sim3_to_poses`.
+    result with `harness.core.geometry.apply_sim3_to_poses`.
     """
     est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
     if reg.sum() < MIN_REGISTERED_FOR_ALIGNMENT:

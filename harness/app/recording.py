@@ -329,7 +329,7 @@ class Recorder:
     # --- 3D -------------------------------------------------------------------------------------
 
     def log_scene(self, scene: Any) -> None:
-        """Log a harness.scene.Scene: reference cameras + trajectory (if any) and the input images, all static."""
+        """Log a harness.core.scene.Scene: reference cameras + trajectory (if any) and the input images, all static."""
         if self._stream is None:
             return
         rr = self._rr

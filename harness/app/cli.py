@@ -1,4 +1,4 @@
-"""The `harness` command line: a thin shim over harness.runner / bench / tables (imports methods lazily).
+"""The `harness` command line: a thin shim over harness.app.runner / bench / tables (imports methods lazily).
 
 Errors caused by the user's input print one line (`error: ...`) and exit with status 2; `--debug` shows tracebacks.
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import click
 
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
 
 
 def _console():
@@ -44,7 +44,7 @@ def user_errors(fn):
 
 
 def _check_datasets_package() -> None:
-    from harness.compat import check_datasets_package
+    from harness.app.compat import check_datasets_package
 
     check_datasets_package()
 
@@ -60,7 +60,7 @@ def main(debug: bool) -> None:
 @user_errors
 def list_cmd(data_root: str | None) -> None:
     """List methods and datasets (and whether each dataset is found under the data root)."""
-    from harness import registry
+    from harness.app import registry
 
     click.echo("methods:")
     width = max(len(n) for n in registry.METHODS)
@@ -102,8 +102,8 @@ def _common_run_options(fn):
 @user_errors
 def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_path, spawn) -> None:
     """Run one method on one dataset; write a recording, results JSON and poses; print the metrics."""
-    from harness import runner
-    from harness.config import parse_overrides
+    from harness.app import runner
+    from harness.app.config import parse_overrides
 
     _check_datasets_package()
     debug = click.get_current_context().find_root().params.get("debug", False)
@@ -121,7 +121,7 @@ def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_pa
 
 
 def _print_run(results: dict) -> None:
-    from harness.tables import markdown_table
+    from harness.app.tables import markdown_table
 
     status = results["status"]
     line = f"{results['method']} on {results['dataset']}: {status}, registered {results['n_registered']}/{results['n_images']}"
@@ -148,8 +148,8 @@ def _print_run(results: dict) -> None:
 @user_errors
 def bench(methods, datasets, seeds, jobs, preset, sets, device, out_dir, data_root) -> None:
     """Run a methods x datasets x seeds matrix and print a markdown table (mean ± std per cell)."""
-    from harness import bench as bench_mod
-    from harness.config import parse_overrides
+    from harness.app import bench as bench_mod
+    from harness.app.config import parse_overrides
 
     _check_datasets_package()
     try:
@@ -178,7 +178,7 @@ def bench(methods, datasets, seeds, jobs, preset, sets, device, out_dir, data_ro
 @user_errors
 def compare(results) -> None:
     """Print the comparison table from earlier results (JSON files or folders of them)."""
-    from harness.tables import load_results, markdown_table
+    from harness.app.tables import load_results, markdown_table
 
     click.echo(markdown_table(load_results(list(results))))
 
@@ -222,8 +222,8 @@ def view(run_path) -> None:
 @user_errors
 def train(what, preset, sets, seed, device, out_dir) -> None:
     """Train a learned method (TransformationNet) and write a checkpoint plus a training recording."""
-    from harness.config import parse_overrides, resolve_method_config
-    from harness.runner import resolve_device, seed_everything
+    from harness.app.config import parse_overrides, resolve_method_config
+    from harness.app.runner import resolve_device, seed_everything
 
     try:
         from methods.transnet import train as train_mod
@@ -232,7 +232,7 @@ def train(what, preset, sets, seed, device, out_dir) -> None:
     config = resolve_method_config(f"train {what}", train_mod.TRAIN_PRESETS, preset, parse_overrides(sets))
     dev = resolve_device(device)
     seed_everything(seed)
-    from harness.recording import Recorder
+    from harness.app.recording import Recorder
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

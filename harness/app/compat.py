@@ -10,11 +10,11 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
 
 # The directory that holds this project's top-level packages (harness/, datasets/, methods/): the
 # repository root for an editable install, site-packages for a wheel. Our `datasets` lives beside `harness`.
-PACKAGES_ROOT = Path(__file__).resolve().parent.parent
+PACKAGES_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _package_dir(module) -> Path | None:

@@ -12,10 +12,10 @@ from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
-from harness import runner
-from harness.atomic import atomic_write_bytes, atomic_write_json
-from harness.errors import HarnessError
-from harness.tables import markdown_table
+from harness.app import runner
+from harness.core.atomic import atomic_write_bytes, atomic_write_json
+from harness.core.errors import HarnessError
+from harness.app.tables import markdown_table
 
 
 def _run_job(req: runner.RunRequest) -> dict:

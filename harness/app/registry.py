@@ -10,7 +10,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from harness.errors import HarnessError, suggest
+from harness.core.errors import HarnessError, suggest
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,7 @@ def load_scene(name: str, root: str | os.PathLike | None = None, options: dict |
 
     Option values may be strings (coerced to the loader's default types) or typed values.
     """
-    from harness.config import resolve_loader_options
+    from harness.app.config import resolve_loader_options
 
     resolved = resolve_dataset(name, root)
     fn = import_target(resolved.loader)

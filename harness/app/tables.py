@@ -1,4 +1,4 @@
-"""Comparison tables from run results (the JSON dicts of harness.runner): mean and spread per cell."""
+"""Comparison tables from run results (the JSON dicts of harness.app.runner): mean and spread per cell."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
 
 # (column title, how to get the value from a result, number format, scale)
 COLUMNS = [

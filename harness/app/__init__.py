@@ -1,0 +1,1 @@
+"""The application layer: runner, CLI, bench, registry, recording and tables (on top of everything else)."""
