@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from methods.flow import (dense_flow, endpoint_error, flow_config, flow_correspondences,
+from methods.flow.dense import (dense_flow, endpoint_error, flow_config, flow_correspondences,
                           forward_backward_consistent, resize_flow)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from harness.core.geometry import invert_pose, make_pose, rotation_angle_between, so3_exp
-from methods.posegraph import average_rotations, chain_poses, pose_graph, solve_translations, window_edges
+from methods.flow.posegraph import average_rotations, chain_poses, pose_graph, solve_translations, window_edges
 
 
 def _trajectory(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -101,7 +101,7 @@ def test_graph_beats_chain_on_known_noise():
 def test_translations_from_directions_fix_lengths_on_a_non_collinear_window():
     """Directions exact, lengths 30 % wrong: with a weak length prior the directions of a window fix the shape
     (up to the global scale, which only the lengths give)."""
-    from methods.posegraph import solve_translations_directions
+    from methods.flow.posegraph import solve_translations_directions
 
     rng = np.random.default_rng(5)
     T = _trajectory(12, rng)

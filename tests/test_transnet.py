@@ -13,8 +13,8 @@ from harness.core.method import StageTimer  # noqa: E402
 from harness.core.metrics import evaluate_poses  # noqa: E402
 from harness.app.recording import Recorder  # noqa: E402
 from harness.app.registry import load_scene  # noqa: E402
-from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain  # noqa: E402
-from methods.posegraph import window_edges  # noqa: E402
+from methods.flow.chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain  # noqa: E402
+from methods.flow.posegraph import window_edges  # noqa: E402
 from methods.transnet.data import augment, flow_normalised  # noqa: E402
 from methods.transnet.model import TransformationNet, count_parameters  # noqa: E402
 
@@ -118,7 +118,7 @@ def test_transnet_method_reduced_run(tiny_scene, chain):
 
 
 def test_flow_essential_reduced_run(tiny_scene):
-    from methods.flow_essential import FlowEssential
+    from methods.flow.essential import FlowEssential
 
     method = FlowEssential({"chain": "graph", "window": 2, "flow_max_side": 96, "min_inliers": 15}, "cpu", 0)
     result = method.run(tiny_scene, Recorder(None, method="flow-essential"))
@@ -177,7 +177,7 @@ def test_seed_metrics_known_values():
 def test_loop_candidates_find_the_closure_of_a_cyclic_sequence():
     """Views that are circular shifts of one texture (a 360-degree pan): the last view looks like the first, so
     the closing pair is a candidate; every candidate lies beyond the window and is a near neighbour on the circle."""
-    from methods.flow_chain import loop_candidates, thumbnail_similarity
+    from methods.flow.chain import loop_candidates, thumbnail_similarity
 
     rng = np.random.default_rng(0)
     n, shift = 16, 6

@@ -48,7 +48,7 @@ def register_method(name: str, target: str, description: str) -> None:
 
 register_method("colmap", "methods.colmap:ColmapIncremental", "COLMAP incremental SfM via pycolmap (SIFT, exhaustive matching, known intrinsics)")
 register_method("glomap", "methods.colmap:ColmapGlobal", "GLOMAP global SfM via pycolmap.global_mapping (SIFT, exhaustive matching, known intrinsics)")
-register_method("flow-essential", "methods.flow_essential:FlowEssential", "essential matrix (RANSAC) on correspondences sampled from dense flow; chain=sequential|graph")
+register_method("flow-essential", "methods.flow.essential:FlowEssential", "essential matrix (RANSAC) on correspondences sampled from dense flow; chain=sequential|graph")
 register_method("transnet", "methods.transnet.method:TransNet", "TransformationNet (seed 000): relative poses from dense flow by a small ResNet; chain=sequential|graph")
 register_method("barf", "methods.nerf.method:Barf", "BARF: NeRF with joint se(3) pose refinement and coarse-to-fine encoding (torch)")
 register_method("nerfmm", "methods.nerf.method:NerfMM", "NeRF--: NeRF with joint pose and focal refinement, no coarse-to-fine (torch)")

@@ -1,14 +1,18 @@
-"""The method interface: a small object with a config and `run(scene, recorder) -> MethodResult`.
+"""The method protocol: typed options, declared reference needs, `run(inputs, recorder, probe) -> MethodResult`.
 
-A method module defines a class with:
-    name: str                       registry name
-    description: str                one line, shown by `harness list`
-    presets: dict[str, dict]        named configurations; "default" must exist
-    def __init__(self, config: dict, device: str, seed: int)
-    def run(self, scene: Scene, recorder: Recorder) -> MethodResult
+A method is a subclass of `Method` with:
+    name, description        registry name; one line for `harness list`
+    Options                  its options dataclass (harness.core.options.Options), one `option(...)` per field
+    presets                  {"default": {}, "<name>": {partial overrides}} ("default" must exist)
+    min_images               fewest images it can work with (the runner refuses smaller scenes before running)
+    init_option              name of the option that may name an earlier stage (a method or a results JSON), or
+                             None; the runner runs that stage first and passes its poses as `inputs.initial`
+    reference_needs(opts)    the reference keys (harness.core.scene.REFERENCE_KEYS) it reads with these options
+    __init__(options, device, seed)
+    run(inputs, recorder, probe) -> MethodResult
 
-`config` is the preset merged with the user's `--set` overrides (method keys only; `dataset.*` keys go to
-the loader). Methods must be deterministic for a given seed on the CPU.
+The runner resolves and checks the options (before anything is written), gives the method `Inputs` with only the
+declared reference, and times `run` less the probe's own time. Methods are deterministic for a seed on the CPU.
 """
 
 from __future__ import annotations
@@ -16,8 +20,13 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
+
+from harness.core.options import Options, resolve_options
+from harness.core.probe import NullProbe
+from harness.core.recorder import NullRecorder
 
 
 @dataclass
@@ -68,3 +77,45 @@ class StageTimer:
             yield
         finally:
             self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - t0
+
+
+class Method:
+    """Base class of every method (see the module docstring for the contract)."""
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    Options: ClassVar[type[Options]] = Options
+    presets: ClassVar[dict[str, dict]] = {"default": {}}
+    min_images: ClassVar[int] = 2
+    init_option: ClassVar[str | None] = None
+
+    def __init__(self, options: Options, device: str = "cpu", seed: int = 0) -> None:
+        if not isinstance(options, self.Options):
+            raise TypeError(f"{type(self).__name__} takes {self.Options.__name__}, got {type(options).__name__}")
+        self.options = options
+        self.device = device
+        self.seed = int(seed)
+
+    @classmethod
+    def resolve(cls, preset: str = "default", overrides: dict[str, Any] | None = None) -> Options:
+        """The checked options of `preset` with `overrides` (strings or typed values)."""
+        return resolve_options(cls.Options, cls.presets, preset, overrides, owner=f"method '{cls.name}'")
+
+    @classmethod
+    def create(cls, preset: str = "default", device: str = "cpu", seed: int = 0, **overrides: Any) -> "Method":
+        """An instance with checked options (tests and scripts)."""
+        return cls(cls.resolve(preset, overrides), device, seed)
+
+    @classmethod
+    def reference_needs(cls, options: Options) -> frozenset[str]:
+        """Reference keys the method reads with `options` (default: none)."""
+        return frozenset()
+
+    def run(self, inputs, recorder=None, probe=None) -> MethodResult:  # pragma: no cover - the interface
+        raise NotImplementedError
+
+
+def run_on_scene(method: Method, scene, recorder=None, probe=None, initial=None) -> MethodResult:
+    """Split `scene` as the runner does (only the declared reference) and run `method` on it (tests, scripts)."""
+    inputs, _ = scene.split(type(method).reference_needs(method.options), initial=initial)
+    return method.run(inputs, recorder or NullRecorder(type(method).name), probe or NullProbe())

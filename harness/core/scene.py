@@ -1,4 +1,11 @@
-"""The scene type every loader returns and every method consumes."""
+"""What loaders return (`Scene`) and what a method is given (`Inputs`), with the reference kept apart (`Reference`).
+
+A loader returns a `Scene`: inputs and reference together. The runner splits it (`Scene.split`): methods get
+`Inputs` (images, intrinsics, names, given matches, bounds, splits, an optional initial estimate from an earlier
+stage) and a `DeclaredReference` that hands out only the reference data the method declared for the options it runs
+with (`Method.reference_needs`); the full `Reference` (poses, depth, points) stays with the runner, which scores
+with it. Reading undeclared reference data raises `ReferenceNotDeclared`.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +13,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
+from harness.core.errors import HarnessError
 
 PoseQuality = Literal["exact", "calibrated", "estimated", "none"]
 
@@ -120,3 +129,133 @@ class Scene:
             points=self.points,
         )
 
+
+    def split(self, declared: frozenset[str] | set[str] = frozenset(), initial: "InitialEstimate | None" = None
+              ) -> tuple["Inputs", "Reference | None"]:
+        """(what a method sees, what only the runner holds). `declared`: the reference keys the method may read."""
+        reference = None
+        if self.world_from_cam is not None or self.depth is not None:
+            reference = Reference(world_from_cam=self.world_from_cam, depth=self.depth, points=self.points)
+        inputs = Inputs(
+            name=self.name, image_names=list(self.image_names), images=self.images, K=self.K,
+            provenance=self.provenance, bounds=self.bounds, matches=self.matches, splits=self.splits,
+            reference=DeclaredReference(reference, frozenset(declared), self.name), initial=initial,
+        )
+        return inputs, reference
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The ground truth a run is scored against; held by the runner, never given to a method whole.
+
+    world_from_cam: (N, 4, 4) float64 OpenCV camera-to-world reference poses, or None.
+    depth:          optional (N, H, W) float32 z-depth (synthetic scenes); inf = no hit.
+    points:         optional (M, 3) reference 3D points.
+    """
+
+    world_from_cam: np.ndarray | None
+    depth: np.ndarray | None = None
+    points: np.ndarray | None = None
+
+
+class ReferenceNotDeclared(HarnessError):
+    """A method read reference data it did not declare for its options."""
+
+
+# The reference data a method may declare (Method.reference_needs), and what each gives.
+REFERENCE_KEYS = {
+    "poses": "every reference world_from_cam (N, 4, 4) (BARF's init=noise / init=reference protocols)",
+    "first_pose": "the reference world_from_cam of image 0 (4, 4) (the seed's chaining from one known pose)",
+    "baseline": "the reference distance between the centres of images 0 and 1 (a scale for up-to-scale chains)",
+}
+
+
+class DeclaredReference:
+    """The part of the reference a method declared, and nothing else.
+
+    Each accessor raises ReferenceNotDeclared unless its key is in `declared`, and HarnessError when the scene has
+    no such reference. `declared` is what the results JSON lists as "uses_reference".
+    """
+
+    def __init__(self, reference: Reference | None, declared: frozenset[str], scene_name: str = "") -> None:
+        unknown = set(declared) - set(REFERENCE_KEYS)
+        if unknown:
+            raise ValueError(f"unknown reference keys {sorted(unknown)}; known: {sorted(REFERENCE_KEYS)}")
+        self._reference = reference
+        self.declared = frozenset(declared)
+        self._scene = scene_name
+
+    def _poses(self, key: str) -> np.ndarray:
+        if key not in self.declared:
+            raise ReferenceNotDeclared(
+                f"the method read reference '{key}' without declaring it (declared: {sorted(self.declared) or 'none'})")
+        if self._reference is None or self._reference.world_from_cam is None:
+            raise HarnessError(f"scene {self._scene} has no reference poses (needed for '{key}')")
+        return self._reference.world_from_cam
+
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) reference world_from_cam (a copy). Needs "poses"."""
+        return self._poses("poses").copy()
+
+    def first_pose(self) -> np.ndarray:
+        """(4, 4) reference world_from_cam of image 0 (a copy). Needs "first_pose"."""
+        return self._poses("first_pose")[0].copy()
+
+    def baseline(self) -> float:
+        """Reference distance between the centres of images 0 and 1. Needs "baseline"."""
+        p = self._poses("baseline")
+        return float(np.linalg.norm(p[1, :3, 3] - p[0, :3, 3]))
+
+
+@dataclass(frozen=True)
+class InitialEstimate:
+    """Poses from an earlier stage (`--set init=<method>` or a results JSON), in that stage's frame and scale.
+
+    world_from_cam: (N, 4, 4) float64 OpenCV camera-to-world, NaN rows where not registered.
+    registered:     (N,) bool.
+    K:              optional (N, 3, 3) intrinsics the stage estimated.
+    points:         optional (M, 3) sparse points of the stage, same frame.
+    source:         where it came from (results JSON path or "method:<name>").
+    """
+
+    world_from_cam: np.ndarray
+    registered: np.ndarray
+    K: np.ndarray | None = None
+    points: np.ndarray | None = None
+    source: str = ""
+
+
+@dataclass
+class Inputs:
+    """Everything a method may use: the images and what a user of the method would have besides them.
+
+    name, image_names, images (N uint8 RGB (H, W, 3)), K (N, 3, 3) float64 in pixels of `images`, provenance (the
+    data's origin; its pose_quality says how trustworthy the runner's reference is, not the poses themselves),
+    bounds (optional (N, 2) near/far per view, LLFF's), matches (optional given correspondences {(i, j): PairMatches},
+    i < j), splits (optional index lists), reference (a DeclaredReference), initial (an InitialEstimate from an
+    earlier stage, or None).
+    """
+
+    name: str
+    image_names: list[str]
+    images: list[np.ndarray]
+    K: np.ndarray
+    provenance: Provenance
+    reference: DeclaredReference
+    bounds: np.ndarray | None = None
+    matches: dict[tuple[int, int], PairMatches] | None = None
+    splits: dict[str, list[int]] | None = None
+    initial: InitialEstimate | None = None
+
+    @property
+    def n_images(self) -> int:
+        return len(self.images)
+
+    def image_size(self, i: int) -> tuple[int, int]:
+        """(width, height) of image i."""
+        h, w = self.images[i].shape[:2]
+        return w, h
+
+    def sizes(self) -> list[tuple[int, int]]:
+        """[(width, height)] of every image."""
+        return [self.image_size(i) for i in range(self.n_images)]

@@ -100,7 +100,7 @@ def flow_points(images: list[np.ndarray], K: np.ndarray, world_from_cam: np.ndar
     images: list of (H, W, 3) uint8 at the resolution of K. The flow runs at flow_max_side; max_reproj_px is in
     pixels of that resolution (so the check does not tighten with image size). Deterministic.
     """
-    from methods.flow import dense_flow, flow_correspondences
+    from methods.flow.dense import dense_flow, flow_correspondences
 
     h, w = images[0].shape[:2]
     f = min(1.0, flow_max_side / max(h, w)) if flow_max_side > 0 else 1.0

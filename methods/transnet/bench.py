@@ -24,7 +24,7 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
     from harness.core.metrics import evaluate_poses
     from harness.app.recording import Recorder
     from harness.app.registry import load_scene
-    from methods.flow_essential import FlowEssential
+    from methods.flow.essential import FlowEssential
     from methods.transnet.method import TransNet
 
     rows = []
@@ -59,8 +59,8 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
 def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
     from harness.core.errors import HarnessError
     from harness.app.registry import load_scene
-    from methods.flow import dense_flow, flow_config
-    from methods.flow_essential import relative_pose_from_flow
+    from methods.flow.dense import dense_flow, flow_config
+    from methods.flow.essential import relative_pose_from_flow
     from methods.transnet.method import DEFAULT_CHECKPOINT, predict_relative_poses
     from methods.transnet.seed_metrics import (fit_translation_scale, nerf_llff_normalised_poses, seed_losses,
                                                seed_normalised_poses, seed_pair_targets)

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from harness.core.geometry import invert_pose, make_pose, scale_intrinsics, so3_exp
-from methods.flow import dense_flow, resize_flow
+from methods.flow.dense import dense_flow, resize_flow
 
 AUG_DEFAULTS: dict = {
     "aug_prob": 0.5,  # probability of a rotation augmentation of image j
@@ -52,7 +52,7 @@ def median_depth_from_flow(flow: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, i
     For real scenes without depth maps (LLFF): gives the translation unit from the reference relative pose.
     NaN if fewer than 20 points triangulate in front of both cameras.
     """
-    from methods.flow import flow_correspondences
+    from methods.flow.dense import flow_correspondences
 
     uv_i, uv_j = flow_correspondences(flow, step=step)
     x_i = cv2.undistortPoints(uv_i.reshape(-1, 1, 2), K_i, None).reshape(-1, 2)
@@ -98,7 +98,7 @@ def pairs_from_scene(scene, pairs, work_wh, flow_cfg, depth_unit: str = "depth",
         flow = dense_flow(scene.images[i], scene.images[j], flow_cfg)
         if max_flow_epe_px > 0 and scene.depth is not None:
             from datasets.synthetic import gt_flow
-            from methods.flow import endpoint_error
+            from methods.flow.dense import endpoint_error
 
             gt, valid = gt_flow(scene, i, j)
             if not endpoint_error(flow, gt, valid)["epe_median"] <= max_flow_epe_px:

@@ -11,7 +11,7 @@ Scale (`scale`), honestly: flow alone cannot tell metric scale.
          the reference poses of images 0 and 1, i.e. two known poses, not one).
   "unit": every relative translation is scaled to length 1 (what a direction-only model gives).
   "chain": the network's rotation and translation direction, with lengths from triangulating the flow and linking
-         the views' depths (methods.flow_chain.depth_consistent_scale), as flow-essential does.
+         the views' depths (methods.flow.chain.depth_consistent_scale), as flow-essential does.
 The first camera is anchored at its reference pose (`anchor=reference`, the seed's "one known pose") or the identity.
 """
 
@@ -24,8 +24,8 @@ import numpy as np
 from harness.core.errors import HarnessError
 from harness.core.geometry import make_pose, project_rotation
 from harness.core.method import MethodResult, StageTimer
-from methods.flow import resize_flow
-from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
+from methods.flow.dense import resize_flow
+from methods.flow.chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "default.pt"
 

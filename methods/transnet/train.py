@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.core.atomic import atomic_write_bytes, atomic_write_json
-from methods.flow import FLOW_DEFAULTS
+from methods.flow.dense import FLOW_DEFAULTS
 from methods.transnet.data import AUG_DEFAULTS, PairPool, batch_arrays, build_pool
 from methods.transnet.model import MODEL_DEFAULTS
 

@@ -7,7 +7,7 @@ translation. We return i_from_j.
 
 Scale (`scale`): an essential matrix fixes the translation only up to scale, so each pair's translation gets a length
 by one of:
-  "chain": scale from the chain (methods.flow_chain.depth_consistent_scale): each pair is triangulated at
+  "chain": scale from the chain (methods.flow.chain.depth_consistent_scale): each pair is triangulated at
            unit baseline, and the per-view median depths are linked across pairs (log-depth ratios of the same
            points, least squares over all pairs), so all steps share one unit, the median depth of view 0. This is
            monocular-VO scale propagation; it drifts slowly, and is not metric.
@@ -29,8 +29,8 @@ import numpy as np
 from harness.core.errors import HarnessError
 from harness.core.geometry import hat, make_pose
 from harness.core.method import MethodResult, StageTimer
-from methods.flow import flow_correspondences
-from methods.flow_chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
+from methods.flow.dense import flow_correspondences
+from methods.flow.chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
 
 _ROBUST = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
 

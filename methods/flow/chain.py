@@ -21,14 +21,14 @@ from harness.core.errors import HarnessError
 from harness.core.geometry import invert_pose, rotation_angle, rotation_angle_between
 from harness.core.method import MethodResult, StageTimer
 from harness.core.metrics import translation_direction_error_deg
-from methods.flow import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config, gray_image
-from methods.posegraph import chain_poses, pose_graph, window_edges
+from methods.flow.dense import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config, gray_image
+from methods.flow.posegraph import chain_poses, pose_graph, window_edges
 
 CHAIN_DEFAULTS: dict = {
     "chain": "sequential",  # "sequential": the seed's chaining from one pose; "graph": windowed pose graph
     "window": 4,  # graph: every pair (i, j) with 0 < j - i <= window is an edge
     # graph: a non-consecutive pair is dropped when fewer than this fraction of its flow correspondences lie within
-    # 4 px of the epipolar lines of the best rigid motion (an essential-matrix RANSAC fit, methods.flow_essential):
+    # 4 px of the epipolar lines of the best rigid motion (an essential-matrix RANSAC fit, methods.flow.essential):
     # the flow itself failed there (periodic texture, displacement too large for DIS), whatever the estimator says.
     # Consecutive pairs are always kept, so the graph stays connected like the chain. 0: keep every pair.
     "min_support": 0.8,
@@ -40,7 +40,7 @@ CHAIN_DEFAULTS: dict = {
     "loops": 2,
     # graph: how the centres are solved once the rotations are averaged. "vectors": c_j - c_i = R_i t_ij as given
     # (lengths trusted as much as directions); "directions": directions trusted, lengths only a weak prior of
-    # weight `length_prior` (methods.posegraph.solve_translations_directions), for estimators whose directions are
+    # weight `length_prior` (methods.flow.posegraph.solve_translations_directions), for estimators whose directions are
     # much better than their lengths (flow-essential: ~1 degree vs ~10 % from the median-depth unit).
     "translations": "vectors",
     "length_prior": 0.02,
@@ -121,7 +121,7 @@ def loop_candidates(similarity: np.ndarray, window: int, per_image: int) -> np.n
 
 def flow_support(pairs, flows, K: np.ndarray) -> np.ndarray:
     """(E,) epipolar support of each pair's flow (see CHAIN_DEFAULTS["min_support"]); 0 where no fit exists."""
-    from methods.flow_essential import relative_pose_from_flow
+    from methods.flow.essential import relative_pose_from_flow
 
     return np.array([relative_pose_from_flow(f, K[i], K[j], scale="unit")[3] for (i, j), f in zip(pairs, flows)])
 
@@ -273,7 +273,7 @@ def _pair_depths(flow: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, i_from_j: n
     """
     import cv2
 
-    from methods.flow import flow_correspondences
+    from methods.flow.dense import flow_correspondences
 
     uv_i, uv_j = flow_correspondences(flow, step=grid_step)
     if len(uv_i) < 20:
