@@ -72,16 +72,10 @@ import numpy as np
 
 APPLICATION_ID = "pose-harness"
 JPEG_QUALITY = 85
-# Lines drawn per match stage and arrows per flow field: enough to see structure, small on disk.
-MAX_MATCH_LINES = 1000
-FLOW_GRID_CELLS = 24
 # At most this many 2D views per blueprint tab (a 190-pair flow run would otherwise open 190 views).
 MAX_VIEWS_PER_TAB = 24
 
 GT_COLOR = (150, 150, 150)
-INLIER_COLOR = (0, 220, 0)
-OUTLIER_COLOR = (230, 0, 0)
-UNKNOWN_MATCH_COLOR = (230, 200, 0)
 _METHOD_PALETTE = [
     (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
     (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207),
@@ -102,43 +96,6 @@ def entity_part(name: str) -> str:
 
 # --------------------------------------------------------------------------------------------------
 # Pure image helpers (no Rerun, no I/O)
-
-
-def flow_to_rgb(flow: np.ndarray, max_magnitude: float | None = None) -> np.ndarray:
-    """Colour-code optical flow. flow: (H, W, 2) pixels (u right, v down) -> (H, W, 3) uint8 RGB.
-
-    HSV coding as in the OpenCV/Middlebury visualisations: hue = direction (atan2(v, u), full circle), saturation
-    full, value = magnitude / max_magnitude clipped to 1 (max_magnitude defaults to the 99th percentile of the
-    finite magnitudes, so a few outliers do not wash the image out). Zero flow and non-finite flow are black.
-    """
-    import cv2
-
-    flow = np.asarray(flow, dtype=np.float32)
-    if flow.ndim != 3 or flow.shape[2] != 2:
-        raise ValueError(f"flow has shape {flow.shape}, expected (H, W, 2)")
-    finite = np.isfinite(flow).all(axis=2)
-    u = np.where(finite, flow[..., 0], 0.0)
-    v = np.where(finite, flow[..., 1], 0.0)
-    magnitude = np.hypot(u, v)
-    if max_magnitude is None:
-        max_magnitude = float(np.percentile(magnitude[finite], 99)) if finite.any() else 0.0
-    scale = 1.0 / max_magnitude if max_magnitude > 0 else 0.0
-    angle_deg = (np.degrees(np.arctan2(v, u)) + 360.0) % 360.0
-    hsv = np.empty(flow.shape[:2] + (3,), dtype=np.uint8)
-    hsv[..., 0] = np.round(angle_deg / 2.0).astype(np.uint16) % 180  # OpenCV 8-bit hue is degrees / 2
-    hsv[..., 1] = 255
-    hsv[..., 2] = np.clip(magnitude * scale * 255.0, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-
-
-def side_by_side(image_i: np.ndarray, image_j: np.ndarray) -> tuple[np.ndarray, float]:
-    """image_i | image_j on one canvas (top-aligned, black padding). Returns (canvas, x offset of image_j)."""
-    a, b = _as_rgb_uint8(image_i), _as_rgb_uint8(image_j)
-    h = max(a.shape[0], b.shape[0])
-    canvas = np.zeros((h, a.shape[1] + b.shape[1], 3), dtype=np.uint8)
-    canvas[: a.shape[0], : a.shape[1]] = a
-    canvas[: b.shape[0], a.shape[1] :] = b
-    return canvas, float(a.shape[1])
 
 
 def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -265,9 +222,9 @@ class Recorder:
         self._est_plane_distance: float | None = None
         self._logged_cams: set[int] = set()
         self._logged_named: dict[str, set[int]] = {}
-        self._match_pairs: set[tuple[int, int]] = set()
+        self._seen: set[str] = set()
         self._views: dict[str, list[str]] = {}  # blueprint tab -> 2D view origins, in first-logged order
-        self._views3d: list[str] = []  # origins of extra 3D views (the relative-pose view), one tab
+        self._views3d: dict[str, list[str]] = {}  # tab -> origins of extra 3D views (the relative-pose view)
         self._used_step = False
         self._has_documents = False
         if self.path is None:
@@ -338,7 +295,7 @@ class Recorder:
             centres = poses[:, :3, 3]
             self._gt_plane_distance = plane_distance_for(centres)
             for i in range(scene.n_images):
-                self._log_camera_at(
+                self.log_camera_at(
                     f"world/gt/cam_{i}", poses[i], scene.K[i], scene.image_size(i),
                     self._gt_plane_distance, GT_COLOR, static=True,
                 )  # fmt: skip
@@ -373,7 +330,7 @@ class Recorder:
         if not np.isfinite(pose).all():
             return
         d = image_plane_distance or self._est_plane_distance or self._gt_plane_distance or 1.0
-        self._log_camera_at(f"world/{self.method}/cam_{int(i)}", pose, K, size_wh, d, method_color(self.method))
+        self.log_camera_at(f"world/{self.method}/cam_{int(i)}", pose, K, size_wh, d, method_color(self.method))
         self._logged_cams.add(int(i))
 
     def log_cameras(
@@ -416,7 +373,7 @@ class Recorder:
         for i in range(n):
             entity = f"{base}/cam_{i}"
             if ok[i]:
-                self._log_camera_at(entity, poses[i], Ks[i], sizes[i], self._est_plane_distance, color)
+                self.log_camera_at(entity, poses[i], Ks[i], sizes[i], self._est_plane_distance, color)
                 logged.add(i)
             elif i in logged:
                 self._stream.log(entity, rr.Clear(recursive=False))
@@ -435,7 +392,7 @@ class Recorder:
         cols = None if colors is None else np.asarray(colors, dtype=np.uint8).reshape(-1, 3)[keep]
         self._stream.log(f"world/{self.method}/{name}", self._rr.Points3D(pts[keep], colors=cols))
 
-    def _log_camera_at(
+    def log_camera_at(
         self,
         entity: str,
         world_from_cam: np.ndarray,
@@ -445,6 +402,10 @@ class Recorder:
         color: tuple[int, int, int],
         static: bool = False,
     ) -> None:
+        """A camera at `entity` (not namespaced): Transform3D (world_from_cam, parent-from-child) and Pinhole with
+        frustum depth `plane_distance`, in `color`, at the current time (or static)."""
+        if self._stream is None:
+            return
         rr = self._rr
         w, h = size_wh
         self._stream.log(
@@ -468,18 +429,27 @@ class Recorder:
 
     # --- 2D -------------------------------------------------------------------------------------
 
-    def log_image(self, entity: str, image: np.ndarray, jpeg: bool = True) -> None:
+    def log_image(self, entity: str, image: np.ndarray, jpeg: bool = True, *, tab: str | None = None,
+                  opacity: float | None = None, draw_order: float | None = None, view: bool = True,
+                  static: bool = False, namespace: bool = True) -> None:
         """Log an image at `entity` (e.g. "render/<view>/rgb") at the current time.
 
         image: (H, W, 3) / (H, W, 4) / (H, W) uint8, or float in [0, 1]. jpeg=True stores a JPEG (quality 85),
-        jpeg=False the raw pixels (exact, ~30x larger).
+        jpeg=False the raw pixels (exact, ~30x larger). The entity gets a 2D view in tab `tab` (default: the
+        entity's first part) unless view=False (an image drawn under another one, as flow over its source image).
+        opacity, draw_order: Rerun's, for layered images. namespace=False: `entity` is already namespaced.
         """
         if self._stream is None:
             return
-        entity = self._namespaced(entity)
-        archetype = _encoded(self._rr, image) if jpeg else self._rr.Image(_as_rgb_uint8(image, allow_grey=True))
-        self._stream.log(entity, archetype)
-        self._add_view(entity.split("/")[0], entity)
+        entity = self._namespaced(entity) if namespace else entity
+        style = {k: v for k, v in (("opacity", opacity), ("draw_order", draw_order)) if v is not None}
+        if jpeg:
+            archetype = self._rr.EncodedImage(contents=encode_jpeg(image), media_type="image/jpeg", **style)
+        else:
+            archetype = self._rr.Image(_as_rgb_uint8(image, allow_grey=True), **style)
+        self._stream.log(entity, archetype, static=static)
+        if view:
+            self._add_view(tab or entity.split("/")[0], entity)
 
     def log_depth(self, entity: str, depth: np.ndarray, meter: float = 1.0) -> None:
         """Log a depth image (H, W) float at `entity` at the current time; non-finite depths become 0 (= no data)."""
@@ -501,127 +471,7 @@ class Recorder:
         cols = None if colors is None else np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
         self._stream.log(entity, self._rr.Points2D(np.asarray(uv, dtype=np.float32).reshape(-1, 2), colors=cols))
 
-    def log_matches(
-        self,
-        i: int,
-        j: int,
-        image_i: np.ndarray,
-        image_j: np.ndarray,
-        uv_i: np.ndarray,
-        uv_j: np.ndarray,
-        inliers: np.ndarray | None,
-        stage: str,
-    ) -> None:
-        """Log correspondences uv_i (N, 2) in image i <-> uv_j (N, 2) in image j as lines on a side-by-side image.
-
-        The side-by-side JPEG goes once per pair to `matches/<i>_<j>` (static); each call logs the lines of one
-        `stage` ("raw", "ratio", "ransac", ...) at `matches/<i>_<j>/<stage>`, current time: green inliers, red
-        outliers, yellow when inliers is None. At most MAX_MATCH_LINES lines are drawn (evenly subsampled).
-        """
-        if self._stream is None:
-            return
-        rr = self._rr
-        base = f"matches/{self.method}/{int(i)}_{int(j)}" if self.overlay else f"matches/{int(i)}_{int(j)}"
-        offset = float(np.asarray(image_i).shape[1])
-        if (int(i), int(j)) not in self._match_pairs:
-            canvas, offset = side_by_side(image_i, image_j)
-            self._stream.log(base, _encoded(rr, canvas), static=True)
-            self._match_pairs.add((int(i), int(j)))
-            self._add_view("matches", base)
-        a = np.asarray(uv_i, dtype=np.float32).reshape(-1, 2)
-        b = np.asarray(uv_j, dtype=np.float32).reshape(-1, 2) + np.float32([offset, 0.0])
-        if inliers is None:
-            colors = np.tile(np.uint8(UNKNOWN_MATCH_COLOR), (len(a), 1))
-        else:
-            colors = np.where(np.asarray(inliers, dtype=bool)[:, None], np.uint8(INLIER_COLOR), np.uint8(OUTLIER_COLOR))
-        if len(a) > MAX_MATCH_LINES:
-            pick = np.linspace(0, len(a) - 1, MAX_MATCH_LINES).round().astype(int)
-            a, b, colors = a[pick], b[pick], colors[pick]
-        strips = np.stack([a, b], axis=1)  # (N, 2 points, 2)
-        self._stream.log(
-            f"{base}/{entity_part(stage)}",
-            rr.LineStrips2D(
-                strips, colors=colors.astype(np.uint8), radii=rr.components.Radius.ui_points(1.0), draw_order=10.0
-            ),
-        )
-
-    def log_flow(self, i: int, j: int, flow: np.ndarray, image: np.ndarray | None = None) -> None:
-        """Log flow (H, W, 2) from image i to j (u right, v down, pixels) at `flow/<i>_<j>`, current time.
-
-        Colour image (see flow_to_rgb), arrows on a FLOW_GRID_CELLS grid at `flow/<i>_<j>/arrows`, and the optional
-        source image at `flow/<i>_<j>/image` under a semi-transparent flow image.
-        """
-        if self._stream is None:
-            return
-        rr = self._rr
-        flow = np.asarray(flow, dtype=np.float32)
-        base = f"flow/{self.method}/{int(i)}_{int(j)}" if self.overlay else f"flow/{int(i)}_{int(j)}"
-        colour = flow_to_rgb(flow)
-        opacity = 0.6 if image is not None else 1.0
-        self._stream.log(base, rr.EncodedImage(contents=encode_jpeg(colour), media_type="image/jpeg",
-                                               opacity=opacity, draw_order=0.0))  # fmt: skip
-        if image is not None:
-            self._stream.log(f"{base}/image", rr.EncodedImage(contents=encode_jpeg(image), media_type="image/jpeg",
-                                                              draw_order=-10.0))  # fmt: skip
-        h, w = flow.shape[:2]
-        stride = max(1, max(h, w) // FLOW_GRID_CELLS)
-        ys, xs = np.mgrid[stride // 2 : h : stride, stride // 2 : w : stride]
-        vectors = flow[ys, xs].reshape(-1, 2)
-        origins = np.stack([xs, ys], axis=-1).reshape(-1, 2).astype(np.float32)
-        keep = np.isfinite(vectors).all(axis=1)
-        self._stream.log(
-            f"{base}/arrows",
-            rr.Arrows2D(origins=origins[keep], vectors=vectors[keep], colors=[(255, 255, 255)], draw_order=10.0),
-        )
-        self._add_view("flow", base)
-
     # --- scalars and text -----------------------------------------------------------------------
-
-    def log_relative_pose(
-        self,
-        i: int,
-        j: int,
-        est_i_from_j: np.ndarray | None,
-        ref_i_from_j: np.ndarray | None,
-        K_i: np.ndarray,
-        K_j: np.ndarray,
-        size_wh: tuple[int, int],
-    ) -> None:
-        """Log one pair's relative pose at `pair/` (current time): camera i at the origin, camera j as estimated
-        (method colour) and as the reference (grey), both in camera i's frame (OpenCV axes), plus their baselines.
-
-        est_i_from_j / ref_i_from_j: (4, 4) or None (not logged). Relative translations of flow methods are only
-        known up to scale, so the estimate is drawn with the reference's baseline length (directions compare,
-        lengths do not); without a reference it is drawn at unit length. The view is replaced at every call, so
-        scrubbing the `frame` timeline steps through the pairs.
-        """
-        if self._stream is None:
-            return
-        rr = self._rr
-        root = self._namespaced("pair")
-        ref = None if ref_i_from_j is None else np.asarray(ref_i_from_j, np.float64)
-        est = None if est_i_from_j is None else np.asarray(est_i_from_j, np.float64).copy()
-        ref_len = float(np.linalg.norm(ref[:3, 3])) if ref is not None and np.isfinite(ref).all() else 1.0
-        ref_len = ref_len if ref_len > 1e-12 else 1.0
-        if est is not None and np.isfinite(est).all():
-            t = est[:3, 3]
-            est[:3, 3] = t / max(float(np.linalg.norm(t)), 1e-12) * ref_len
-        else:
-            est = None
-        d = 0.5 * ref_len
-        self._log_camera_at(f"{root}/cam_i", np.eye(4), K_i, size_wh, d, (230, 230, 230))
-        strips, colors = [], []
-        for name, pose, color in (("ref_j", ref, GT_COLOR), ("est_j", est, method_color(self.method))):
-            if pose is None:
-                self._stream.log(f"{root}/{name}", rr.Clear(recursive=True))
-                continue
-            self._log_camera_at(f"{root}/{name}", pose, K_j, size_wh, d, color)
-            strips.append(np.stack([np.zeros(3), pose[:3, 3]]))
-            colors.append(color)
-        self._stream.log(f"{root}/baselines", rr.LineStrips3D(strips, colors=colors) if strips else rr.Clear(recursive=False))
-        if root not in self._views3d:
-            self._stream.log(root, rr.ViewCoordinates.RDF, static=True)  # camera i's axes, as `world` has
-            self._views3d.append(root)
 
     def log_scalar(self, name: str, value: float) -> None:
         """Log a scalar at `metrics/<name>` at the current time (name may contain '/': "loss/photo")."""
@@ -659,6 +509,38 @@ class Recorder:
 
     # --- blueprint ------------------------------------------------------------------------------
 
+    def log(self, entity: str, *archetypes: Any, static: bool = False) -> None:
+        """Log Rerun archetypes at `entity` as given (already namespaced by the caller, see `namespaced`).
+
+        The escape hatch for the method families' own views (methods/<family>/visual.py)."""
+        if self._stream is None:
+            return
+        self._stream.log(entity, *archetypes, static=static)
+
+    @property
+    def color(self) -> tuple[int, int, int]:
+        """This method's colour in every view."""
+        return method_color(self.method)
+
+    def first_time(self, key: str) -> bool:
+        """True the first time `key` is asked about (static things logged once: a pair's canvas, a view's axes)."""
+        if key in self._seen:
+            return False
+        self._seen.add(key)
+        return True
+
+    def namespaced(self, entity: str) -> str:
+        """`entity` with the method inserted after its first part in benches (`flow/3_4` -> `flow/sfm/3_4`)."""
+        return self._namespaced(entity)
+
+    def add_view(self, tab: str, origin: str, kind: str = "2d") -> None:
+        """Show `origin` in the layout: a 2D view in blueprint tab `tab`, or (kind="3d") a 3D view in tab `tab`."""
+        if kind == "3d":
+            if origin not in self._views3d.setdefault(tab, []):
+                self._views3d[tab].append(origin)
+        else:
+            self._add_view(tab, origin)
+
     def _namespaced(self, entity: str) -> str:
         entity = entity.strip("/")
         if not self.overlay:
@@ -681,8 +563,8 @@ class Recorder:
         for tab, origins in self._views.items():
             views = [rrb.Spatial2DView(origin=o, name=o) for o in origins[:MAX_VIEWS_PER_TAB]]
             tabs.append(rrb.Grid(contents=views, name=tab))
-        if self._views3d:
-            tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in self._views3d], name="pair"))
+        for tab, origins in self._views3d.items():
+            tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in origins], name=tab))
         tabs.append(rrb.TextLogView(origin="log", name="log"))
         if self._has_documents:
             documents = [rrb.TextDocumentView(origin=o, name=o) for o in ("config", "summary")]

@@ -70,28 +70,6 @@ def resolve_device(device: str) -> str:
     return "cuda" if cuda else "cpu"
 
 
-def versions() -> dict:
-    """Python, package versions (from metadata, without importing them) and the git commit."""
-    out = {"python": platform.python_version()}
-    for pkg in _PACKAGES:
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            pass
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(PROJECT_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(PROJECT_ROOT), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=5,
-        ).stdout.strip()
-        out["git_commit"] = (commit + ("-dirty" if dirty else "")) or None
-    except (OSError, subprocess.SubprocessError):
-        out["git_commit"] = None
-    return out
-
-
 def _finite_or_none(x):
     if x is None:
         return None

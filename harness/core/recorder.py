@@ -23,21 +23,23 @@ class RecorderLike(Protocol):
 
     method: str
     enabled: bool
+    color: tuple[int, int, int]  # the method's colour in every view
 
     def set_frame(self, frame: int) -> None: ...
     def set_step(self, step: int) -> None: ...
     def log_cameras(self, world_from_cam: np.ndarray, K: np.ndarray, sizes: list[tuple[int, int]],
                     registered: np.ndarray | None = None, name: str | None = None) -> None: ...
-    def log_camera(self, entity: str, world_from_cam: np.ndarray, K: np.ndarray, size_wh: tuple[int, int],
+    def log_camera_at(self, entity: str, world_from_cam: np.ndarray, K: np.ndarray, size_wh: tuple[int, int],
                    plane_distance: float, color: tuple[int, int, int]) -> None: ...
     def log_points(self, points: np.ndarray, colors: np.ndarray | None = None, name: str = "points") -> None: ...
-    def log_image(self, entity: str, image: np.ndarray, jpeg: bool = True, **style: Any) -> None: ...
+    def log_image(self, entity: str, image: np.ndarray, jpeg: bool = True, **style: Any) -> None: ...  # tab, opacity, draw_order, view, static, namespace
     def log_depth(self, entity: str, depth: np.ndarray, meter: float = 1.0) -> None: ...
     def log_keypoints(self, i: int, uv: np.ndarray, colors: np.ndarray | None = None, name: str = "keypoints") -> None: ...
     def log_scalar(self, name: str, value: float) -> None: ...
     def log_text(self, message: str, level: str = "INFO") -> None: ...
     def log(self, entity: str, *archetypes: Any, static: bool = False) -> None: ...
     def namespaced(self, entity: str) -> str: ...
+    def first_time(self, key: str) -> bool: ...
     def add_view(self, tab: str, origin: str, kind: str = "2d") -> None: ...
 
 
@@ -45,6 +47,7 @@ class NullRecorder:
     """A recorder that records nothing (no file, no Rerun import): for nested or unrecorded runs and tests."""
 
     enabled = False
+    color = (128, 128, 128)
 
     def __init__(self, method: str = "method") -> None:
         self.method = method
@@ -58,8 +61,11 @@ class NullRecorder:
     def log_cameras(self, *args: Any, **kwargs: Any) -> None:
         pass
 
-    def log_camera(self, *args: Any, **kwargs: Any) -> None:
+    def log_camera_at(self, *args: Any, **kwargs: Any) -> None:
         pass
+
+    def first_time(self, key: str) -> bool:
+        return False
 
     def log_points(self, *args: Any, **kwargs: Any) -> None:
         pass
