@@ -31,6 +31,7 @@ from datasets.raycast import (Box, Sphere, TextureAtlas, cast_rays, flow_from_de
 from harness.core.atomic import atomic_write_npz
 from harness.core.errors import HarnessError
 from harness.core.geometry import intrinsics_matrix, look_at, scale_intrinsics, so3_exp
+from harness.core.options import coerce_like
 from harness.core.scene import Provenance, Scene
 
 # Bump when the rendered output for the same options changes (invalidates caches).
@@ -429,13 +430,11 @@ def cache_key(trajectory: str, options: dict) -> str:
 
 
 def _coerce_options(trajectory: str, given: dict) -> dict:
-    from harness.app.config import coerce
-
     if trajectory not in TRAJECTORIES:
         raise HarnessError(f"synthetic: unknown trajectory '{trajectory}'; choose one of {', '.join(TRAJECTORIES)}")
     options = {}
     for key, default in DEFAULT_OPTIONS.items():
-        value = coerce(f"dataset.{key}", given[key], default)
+        value = coerce_like(f"dataset.{key}", given[key], default)
         if isinstance(default, bool):
             value = bool(value)
         elif isinstance(default, int):
