@@ -1,4 +1,14 @@
-"""Small helpers shared by the real-data loaders (path checks, subsets, numeric text parsing)."""
+"""Small helpers shared by the real-data loaders (path checks, subsets, text parsing, numbers checked at the door).
+
+Every loader refuses non-finite or impossible numbers before any method runs, with one HarnessError line that
+names the file and, where the file has them, the row or line. The checks live here so that each loader calls
+them once: `check_finite`, `check_positive`, `check_rotation`, `check_intrinsics` on the numbers it reads, and
+`check_scene` on the Scene it returns.
+
+`where` arguments are the start of the message: the file (`path`) or the file and its place in it
+(`f"{path}:{line}"`, `f"{path}: frame 3"`). With `row_label`, the array's first axis is rows of the file and the
+first bad row is named (`row 3`, 0-based, as numpy counts the rows of an .npy array).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.core.errors import HarnessError
+from harness.core.scene import Scene
 
 
 def require_dir(path: str | Path, what: str = "scene folder") -> Path:
@@ -36,14 +47,132 @@ def evenly_spaced(n: int, n_views: int) -> list[int]:
     return [int(i) for i in np.round(np.linspace(0, n - 1, n_views)).astype(int)]
 
 
-def read_numbers(path: Path, what: str) -> np.ndarray:
-    """All whitespace-separated numbers in a text file as float64 (1-D)."""
+def read_text(path: Path, what: str) -> str:
+    """A text file as str: UTF-8 with an optional byte-order mark (editors on Windows write one), bad bytes replaced.
+
+    Messages that quote the file's text should quote it with repr (`{token!r}`), so that an unprintable
+    character shows as an escape instead of vanishing.
+    """
     require_file(path, what)
-    tokens = path.read_text(errors="replace").split()
-    try:
-        return np.array([float(t) for t in tokens], dtype=np.float64)
-    except ValueError as exc:
-        raise HarnessError(f"{path}: {what} is not all numbers ({exc})") from None
+    return path.read_bytes().decode("utf-8-sig", errors="replace")
+
+
+def read_numbers(path: Path, what: str) -> np.ndarray:
+    """All whitespace-separated numbers in a text file as float64 (1-D); each must be finite.
+
+    HarnessError "<path>:<line>: ..." naming the first token that is not a number or is nan / inf.
+    """
+    values = []
+    for lineno, line in enumerate(read_text(path, what).splitlines(), 1):
+        for token in line.split():
+            try:
+                value = float(token)
+            except ValueError:
+                raise HarnessError(f"{path}:{lineno}: {what}: expected a number, got {token!r}") from None
+            if not np.isfinite(value):
+                raise HarnessError(f"{path}:{lineno}: {what}: expected a finite number, got {token!r}")
+            values.append(value)
+    return np.array(values, dtype=np.float64)
+
+
+# Default tolerance for a rotation read from a file: entries printed with 6 significant digits are off by ~1e-6,
+# a matrix that is not a rotation is off by far more (a 1e-3 error is a 0.06 degree skew).
+ROTATION_ATOL = 1e-3
+
+
+def _rows(values: np.ndarray, bad: np.ndarray, where, row_label: str | None) -> tuple[str, np.ndarray, np.ndarray]:
+    """(message prefix naming the first bad row, that row's values, its bad mask); the whole array without rows."""
+    if row_label is None:
+        return f"{where}", values, bad
+    rows = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
+    first = int(rows[0])
+    more = f" (and {len(rows) - 1} more {row_label}s)" if len(rows) > 1 else ""
+    return f"{where}: {row_label} {first}{more}", values[first], bad[first]
+
+
+def _at(bad: np.ndarray) -> str:
+    """' at index i' / ' at index [i, j]' of the first True in `bad` ('' for a scalar)."""
+    if bad.ndim == 0:
+        return ""
+    index = [int(i) for i in np.argwhere(bad)[0]]
+    return f" at index {index[0]}" if len(index) == 1 else f" at index {index}"
+
+
+def check_finite(where, values, what: str, row_label: str | None = None) -> None:
+    """HarnessError "<where>[: <row_label> r]: <what> has nan at index [i, j]" if any entry is nan or inf."""
+    values = np.asarray(values, dtype=np.float64)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        prefix, row, row_bad = _rows(values, bad, where, row_label)
+        first = row[tuple(np.argwhere(row_bad)[0])] if row_bad.ndim else row
+        raise HarnessError(f"{prefix}: {what} has {first:g}{_at(row_bad)}")
+
+
+def check_positive(where, values, what: str, row_label: str | None = None) -> None:
+    """Finite and > 0 (sizes, focal lengths, depths); HarnessError naming the first value that is not."""
+    check_finite(where, values, what, row_label)
+    values = np.asarray(values, dtype=np.float64)
+    bad = ~(values > 0)
+    if bad.any():
+        prefix, row, row_bad = _rows(values, bad, where, row_label)
+        first = row[tuple(np.argwhere(row_bad)[0])] if row_bad.ndim else row
+        raise HarnessError(f"{prefix}: {what} must be positive, got {first:g}{_at(row_bad)}")
+
+
+def check_rotation(where, R, what: str = "rotation", row_label: str | None = None,
+                   atol: float = ROTATION_ATOL) -> None:
+    """R (3, 3), or (N, 3, 3) with row_label, must be finite, orthonormal and of determinant +1 to `atol`.
+
+    The message says by how much it is not a rotation: the determinant and max |R^T R - I|.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    check_finite(where, R, what, row_label)
+    stack = R.reshape(-1, 3, 3)
+    det = np.linalg.det(stack)
+    orthogonality = np.abs(np.swapaxes(stack, -1, -2) @ stack - np.eye(3)).max(axis=(1, 2))
+    bad = (np.abs(det - 1.0) > atol) | (orthogonality > atol)
+    if bad.any():
+        prefix, _, _ = _rows(stack, bad, where, row_label)
+        k = int(np.flatnonzero(bad)[0])
+        raise HarnessError(f"{prefix}: {what} is not a rotation matrix (det {det[k]:.6g}, max |R^T R - I| "
+                           f"{orthogonality[k]:.3g}; tolerance {atol:g})")
+
+
+def check_intrinsics(where, K, what: str = "K", row_label: str | None = None) -> None:
+    """K (3, 3), or (N, 3, 3) with row_label: finite, focal lengths fx = K[0, 0], fy = K[1, 1] > 0, last row 0 0 1.
+
+    Together these make K invertible: an all-zero calibration is refused here, naming its file, instead of as
+    `LinAlgError: Singular matrix` deep inside a method.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    check_finite(where, K, what, row_label)
+    stack = K.reshape(-1, 3, 3)
+    focal = stack[:, [0, 1], [0, 1]]
+    last_row_bad = np.abs(stack[:, 2] - (0.0, 0.0, 1.0)).max(axis=1) > 1e-9
+    bad = ~(focal > 0).all(axis=1) | last_row_bad
+    if bad.any():
+        prefix, _, _ = _rows(stack, bad, where, row_label)
+        k = int(np.flatnonzero(bad)[0])
+        if last_row_bad[k]:
+            problem = f"last row must be 0 0 1, got {' '.join(f'{v:g}' for v in stack[k, 2])}"
+        else:
+            problem = f"focal lengths fx {focal[k, 0]:g}, fy {focal[k, 1]:g} must be positive"
+        raise HarnessError(f"{prefix}: {what} is not a camera matrix ({problem})")
+
+
+def check_scene(where, scene: Scene) -> Scene:
+    """The last check of every loader, on what it built: at least one image, none empty, a valid K for each.
+
+    Fewer than the two images most methods need is the runner's business (`Method.min_images`), not the loader's.
+    Returns `scene`, so a loader can end with `return check_scene(folder, Scene(...))`.
+    """
+    if scene.n_images == 0:
+        raise HarnessError(f"{where}: no images")
+    for name, image, K in zip(scene.image_names, scene.images, scene.K):
+        if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] == 0 or image.shape[1] == 0:
+            raise HarnessError(f"{where}: image {name} has shape {image.shape}, expected (H >= 1, W >= 1, 3)")
+        check_intrinsics(f"{where}: image {name}", K)
+    return scene
 
 
 def option_int(value, name: str, where: Path) -> int:
