@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.common import evenly_spaced, image_folders, option_int, require_dir, require_file
+from datasets.common import (check_finite, check_positive, check_rotation, check_scene, evenly_spaced, image_folders,
+                             option_int, require_dir, require_file)
 from datasets.imageio import list_images, read_image
 from harness.core.errors import HarnessError
 from harness.core.geometry import intrinsics_matrix, world_from_cam_from_llff
@@ -23,7 +24,11 @@ from harness.core.scene import Provenance, Scene
 
 
 def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """poses_bounds.npy -> (poses (N, 3, 5) float64, bounds (N, 2) float64)."""
+    """poses_bounds.npy -> (poses (N, 3, 5) float64, bounds (N, 2) float64).
+
+    Every row is checked (row i is image i in sorted order, 0-based): the rotation block a rotation, the centre
+    finite, hwf H, W and focal positive, bounds 0 < near < far. HarnessError "<path>: row i: ..." otherwise.
+    """
     require_file(path, "LLFF pose file")
     try:
         arr = np.load(path, allow_pickle=False)
@@ -32,7 +37,16 @@ def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0:
         raise HarnessError(f"{path}: expected an (N, 17) array of LLFF poses and bounds, got shape {arr.shape}")
     arr = arr.astype(np.float64)
-    return arr[:, :15].reshape(-1, 3, 5), arr[:, 15:17].copy()
+    poses, bounds = arr[:, :15].reshape(-1, 3, 5), arr[:, 15:17].copy()
+    check_rotation(path, poses[:, :, :3], "pose rotation (columns 0-2 of the 3x5 pose)", row_label="row")
+    check_finite(path, poses[:, :, 3], "camera centre (column 3 of the 3x5 pose)", row_label="row")
+    check_positive(path, poses[:, :, 4], "hwf (height, width, focal)", row_label="row")
+    check_positive(path, bounds, "near/far bounds", row_label="row")
+    inverted = np.flatnonzero(bounds[:, 0] >= bounds[:, 1])
+    if inverted.size:
+        r = int(inverted[0])
+        raise HarnessError(f"{path}: row {r}: near bound {bounds[r, 0]:g} is not below far bound {bounds[r, 1]:g}")
+    return poses, bounds
 
 
 def load(path: Path, factor: int = 8, n_views: int = 0) -> Scene:
@@ -79,7 +93,7 @@ def load(path: Path, factor: int = 8, n_views: int = 0) -> Scene:
         Ks.append(intrinsics_matrix(focal * sx, focal * sy, (w - 1) / 2.0, (h - 1) / 2.0))
         images.append(image)
 
-    return Scene(
+    return check_scene(folder, Scene(
         name=folder.name,
         image_names=[files[i].name for i in keep],
         images=images,
@@ -93,4 +107,4 @@ def load(path: Path, factor: int = 8, n_views: int = 0) -> Scene:
             params={"factor": factor, "n_views": n_views, "image_dir": image_dir.name},
         ),
         bounds=bounds[keep],
-    )
+    ))
