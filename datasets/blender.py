@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.common import evenly_spaced, option_bool, option_int, require_dir, require_file
+from datasets.common import (check_finite, check_rotation, check_scene, evenly_spaced, option_bool, option_int,
+                             read_text, require_dir)
 from datasets.imageio import IMAGE_SUFFIXES, float_to_uint8, read_image_rgba
 from harness.core.errors import HarnessError
 from harness.core.geometry import intrinsics_matrix, world_from_cam_from_opengl
@@ -25,10 +26,9 @@ SPLITS = ("train", "val", "test")
 
 
 def _read_transforms(path: Path) -> dict:
-    require_file(path, "Blender transforms file")
     try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        meta = json.loads(read_text(path, "Blender transforms file"))
+    except json.JSONDecodeError as exc:
         raise HarnessError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict) or "camera_angle_x" not in meta or not isinstance(meta.get("frames"), list):
         raise HarnessError(f"{path}: expected a JSON object with 'camera_angle_x' and a 'frames' list")
@@ -48,12 +48,18 @@ def _frame_image(folder: Path, frame: dict, transforms: Path, index: int) -> Pat
 
 
 def _frame_pose(frame: dict, transforms: Path, index: int) -> np.ndarray:
+    """The frame's transform_matrix, checked (finite, a rotation, last row 0 0 0 1), as OpenCV world_from_cam."""
+    where = f"{transforms}: frame {index}"
     try:
         c2w = np.array(frame["transform_matrix"], dtype=np.float64)
     except (TypeError, ValueError):
         c2w = np.zeros(0)
-    if c2w.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(c2w)):
-        raise HarnessError(f"{transforms}: frame {index}: transform_matrix is not a finite 4x4 matrix")
+    if c2w.shape not in ((4, 4), (3, 4)):
+        raise HarnessError(f"{where}: transform_matrix is not a 4x4 (or 3x4) matrix of numbers")
+    check_finite(where, c2w, "transform_matrix")
+    check_rotation(where, c2w[:3, :3], "transform_matrix rotation block")
+    if c2w.shape == (4, 4) and np.abs(c2w[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-6:
+        raise HarnessError(f"{where}: transform_matrix last row must be 0 0 0 1, got {' '.join(f'{v:g}' for v in c2w[3])}")
     return world_from_cam_from_opengl(c2w)
 
 
@@ -85,7 +91,7 @@ def load(path: Path, split: str = "train", n_views: int = 0, white_background: b
             angle_x = float(meta["camera_angle_x"])
         except (TypeError, ValueError):
             raise HarnessError(f"{transforms}: camera_angle_x is not a number") from None
-        if not 0.0 < angle_x < math.pi:
+        if not 0.0 < angle_x < math.pi:  # also false for nan
             raise HarnessError(f"{transforms}: camera_angle_x {angle_x} is not an angle in (0, pi) radians")
         frames = meta["frames"]
         if not frames:
@@ -106,7 +112,7 @@ def load(path: Path, split: str = "train", n_views: int = 0, white_background: b
             poses.append(pose)
             names.append(image_path.relative_to(folder).as_posix())
 
-    return Scene(
+    return check_scene(folder, Scene(
         name=folder.name,
         image_names=names,
         images=images,
@@ -120,4 +126,4 @@ def load(path: Path, split: str = "train", n_views: int = 0, white_background: b
             params={"split": split, "n_views": n_views, "white_background": white_background},
         ),
         splits=split_index,
-    )
+    ))
