@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.common import require_dir
+from datasets.common import check_finite, check_intrinsics, check_rotation, check_scene, read_text, require_dir
 from datasets.imageio import read_image
 from harness.core.errors import HarnessError
-from harness.core.geometry import is_rotation, project_rotation, world_from_cam_from_cam_from_world
+from harness.core.geometry import project_rotation, world_from_cam_from_cam_from_world
 from harness.core.scene import Provenance, Scene
 
 
@@ -29,26 +29,29 @@ def find_par_file(folder: Path) -> Path:
 
 def read_par(path: Path) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
     """Parse a _par.txt -> [(image name, K (3,3), R (3,3), t (3,))] in file order (R, t cam_from_world)."""
-    lines = [(n, line.split()) for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1)]
+    text = read_text(path, "Middlebury camera file")
+    lines = [(n, line.split()) for n, line in enumerate(text.splitlines(), 1)]
     lines = [(n, toks) for n, toks in lines if toks]
     if not lines:
         raise HarnessError(f"{path}: empty camera file")
     n0, head = lines[0]
-    if len(head) != 1 or not head[0].isdigit():
-        raise HarnessError(f"{path}:{n0}: expected the number of images, got '{' '.join(head)[:60]}'")
+    if len(head) != 1 or not (head[0].isascii() and head[0].isdigit()) or int(head[0]) < 1:
+        raise HarnessError(f"{path}:{n0}: expected the number of images (>= 1), got {' '.join(head)[:60]!r}")
     count = int(head[0])
     cams = []
     for n, toks in lines[1:]:
+        where = f"{path}:{n}"
         if len(toks) != 22:
-            raise HarnessError(f"{path}:{n}: expected an image name and 21 numbers (K, R, t), got {len(toks)} fields")
+            raise HarnessError(f"{where}: expected an image name and 21 numbers (K, R, t), got {len(toks)} fields")
         try:
             v = np.array([float(t) for t in toks[1:]], dtype=np.float64)
         except ValueError as exc:
-            raise HarnessError(f"{path}:{n}: expected 21 numbers after the image name ({exc})") from None
-        R = v[9:18].reshape(3, 3)
-        if not is_rotation(R, atol=1e-4):
-            raise HarnessError(f"{path}:{n}: r11..r33 are not a rotation matrix (det {np.linalg.det(R):.4f})")
-        cams.append((toks[0], v[:9].reshape(3, 3), project_rotation(R), v[18:21]))
+            raise HarnessError(f"{where}: expected 21 numbers after the image name ({exc})") from None
+        check_finite(where, v, "k11..t3")
+        K, R = v[:9].reshape(3, 3), v[9:18].reshape(3, 3)
+        check_intrinsics(where, K, "k11..k33")
+        check_rotation(where, R, "r11..r33", atol=1e-4)
+        cams.append((toks[0], K, project_rotation(R), v[18:21]))
     if len(cams) != count:
         raise HarnessError(f"{path}: header says {count} images but {len(cams)} camera lines follow")
     return cams
@@ -60,7 +63,7 @@ def load(path: Path) -> Scene:
     par = find_par_file(folder)
     cams = read_par(par)
     images = [read_image(folder / name) for name, *_ in cams]
-    return Scene(
+    return check_scene(par, Scene(
         name=folder.name,
         image_names=[name for name, *_ in cams],
         images=images,
@@ -73,4 +76,4 @@ def load(path: Path) -> Scene:
             notes="gantry calibration; some views are rotated 180 degrees in the image plane (negative latitude)",
             params={"camera_file": par.name},
         ),
-    )
+    ))

@@ -16,10 +16,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.common import image_folders, option_int, read_numbers, require_dir
+from datasets.common import (check_intrinsics, check_positive, check_rotation, check_scene, image_folders, option_int,
+                             read_numbers, require_dir)
 from datasets.imageio import list_images, read_image
 from harness.core.errors import HarnessError
-from harness.core.geometry import is_rotation, project_rotation, scale_intrinsics, world_from_cam_from_strecha
+from harness.core.geometry import project_rotation, scale_intrinsics, world_from_cam_from_strecha
 from harness.core.scene import Provenance, Scene
 
 # A K file is "consistent" with the scaled .camera K when every entry agrees to this many pixels.
@@ -28,15 +29,16 @@ K_FILE_TOLERANCE_PX = 0.05
 
 def read_camera(path: Path) -> dict:
     """Parse one .camera file -> {K (3,3), distortion (3,), R_c2w (3,3), centre (3,), size_wh (2,)} (full res)."""
-    v = read_numbers(path, "Strecha camera file")
+    v = read_numbers(path, "Strecha camera file")  # refuses nan / inf, naming the line
     if v.size != 26:
         raise HarnessError(f"{path}: expected 26 numbers (K, distortion, R, C, width height), got {v.size}")
-    R = v[12:21].reshape(3, 3)
+    K, R = v[:9].reshape(3, 3), v[12:21].reshape(3, 3)
+    check_intrinsics(f"{path}: lines 1-3", K)
     # The files carry 6 significant digits; re-orthonormalise, but refuse anything that is not a rotation.
-    if not is_rotation(R, atol=1e-3):
-        raise HarnessError(f"{path}: lines 5-7 are not a rotation matrix (det {np.linalg.det(R):.4f})")
+    check_rotation(f"{path}: lines 5-7", R, "R")
+    check_positive(f"{path}: line 9", v[24:26], "width height")
     return {
-        "K": v[:9].reshape(3, 3),
+        "K": K,
         "distortion": v[9:12],
         "R_c2w": project_rotation(R),
         "centre": v[21:24],
@@ -87,6 +89,7 @@ def load(path: Path, factor: int = 4) -> Scene:
         if v.size != 9:
             raise HarnessError(f"{k_file}: expected 9 numbers (3x3 K), got {v.size}")
         k_from_file = v.reshape(3, 3)
+        check_intrinsics(k_file, k_from_file)
     notes = []
 
     images, Ks, poses = [], [], []
@@ -118,7 +121,7 @@ def load(path: Path, factor: int = 4) -> Scene:
 
     if downsample > 1:
         notes.append(f"images/ downsampled {downsample}x in memory (INTER_AREA)")
-    return Scene(
+    return check_scene(folder, Scene(
         name=folder.name,
         image_names=[f.name for f in files],
         images=images,
@@ -131,4 +134,4 @@ def load(path: Path, factor: int = 4) -> Scene:
             notes="; ".join(["metric, laser-scan based reference cameras", *notes]),
             params={"factor": factor, "image_dir": image_dir.name},
         ),
-    )
+    ))
