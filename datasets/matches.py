@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.common import read_numbers, require_dir, require_file
+from datasets.common import check_finite, check_intrinsics, check_scene, read_numbers, require_dir
 from datasets.imageio import IMAGE_SUFFIXES, read_image
 from harness.core.errors import HarnessError
 from harness.core.scene import PairMatches, Provenance, Scene
@@ -26,7 +26,7 @@ def _numbered_images(folder: Path) -> list[Path]:
     """Images named <k>.<ext>, k = 1..N (numeric order, so 10.png follows 9.png)."""
     found = {}
     for p in folder.iterdir():
-        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit():
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isascii() and p.stem.isdigit():
             k = int(p.stem)
             if k in found:
                 raise HarnessError(f"{folder}: two images numbered {k} ({found[k].name}, {p.name})")
@@ -39,13 +39,18 @@ def _numbered_images(folder: Path) -> list[Path]:
     return [found[k] for k in sorted(found)]
 
 
-def parse_matching_file(path: Path, image_id: int, n_images: int) -> dict[int, tuple[list, list, list]]:
+def parse_matching_file(path: Path, image_id: int, sizes_wh: list[tuple[int, int]]) -> dict[int, tuple[list, list, list]]:
     """Parse matching<image_id>.txt -> {j (1-based): ([uv_i], [uv_j], [rgb])} for every image j it matches.
 
-    Raises HarnessError "<path>:<line>: expected ..., got ..." on the first malformed line.
+    sizes_wh: (width, height) of images 1..N; every (u, v) must lie in its image, [-0.5, W - 0.5] x [-0.5, H - 0.5]
+    in the pixel-centre convention. A UTF-8 byte-order mark at the start is skipped.
+    Raises HarnessError "<path>:<line>: expected ..., got ..." on the first malformed line (tokens quoted with
+    repr, so an unprintable character shows as an escape).
     """
+    n_images = len(sizes_wh)
     out: dict[int, tuple[list, list, list]] = {}
-    with open(path, encoding="utf-8", errors="replace", newline=None) as fh:  # newline=None: CRLF -> \n
+    # utf-8-sig: skip a byte-order mark; newline=None: CRLF -> \n
+    with open(path, encoding="utf-8-sig", errors="replace", newline=None) as fh:
         for lineno, line in enumerate(fh, 1):
             tokens = line.split()
             if not tokens:
@@ -57,13 +62,11 @@ def parse_matching_file(path: Path, image_id: int, n_images: int) -> dict[int, t
                 values = [float(t) for t in tokens]
             except ValueError:
                 bad = next(t for t in tokens if not _is_float(t))
-                raise HarnessError(f"{where}: expected numbers 'n r g b u v j u v ...', got '{bad}'") from None
-            if not all(np.isfinite(values)):
-                bad = tokens[int(np.argmin(np.isfinite(values)))]
-                raise HarnessError(f"{where}: expected finite numbers, got '{bad}'")
+                raise HarnessError(f"{where}: expected numbers 'n r g b u v j u v ...', got {bad!r}") from None
+            check_finite(where, values, "numbers 'n r g b u v j u v ...'")
             n = values[0]
             if n != int(n) or n < 1:
-                raise HarnessError(f"{where}: expected a feature count n >= 1 first, got '{tokens[0]}'")
+                raise HarnessError(f"{where}: expected a feature count n >= 1 first, got {tokens[0]!r}")
             n = int(n)
             expected = 6 + 3 * (n - 1)
             if len(values) != expected:
@@ -74,17 +77,27 @@ def parse_matching_file(path: Path, image_id: int, n_images: int) -> dict[int, t
             if any(c != int(c) or not 0 <= c <= 255 for c in rgb):
                 raise HarnessError(f"{where}: expected r g b in 0..255, got {' '.join(tokens[1:4])}")
             uv = values[4:6]
+            _check_in_image(where, uv, image_id, sizes_wh)
             for k in range(n - 1):
                 j, u, v = values[6 + 3 * k: 9 + 3 * k]
                 if j != int(j) or not 1 <= j <= n_images or int(j) == image_id:
                     raise HarnessError(
-                        f"{where}: expected an image id in 1..{n_images} other than {image_id}, got '{tokens[6 + 3 * k]}'"
+                        f"{where}: expected an image id in 1..{n_images} other than {image_id}, got {tokens[6 + 3 * k]!r}"
                     )
+                _check_in_image(where, (u, v), int(j), sizes_wh)
                 uv_i, uv_j, colors = out.setdefault(int(j), ([], [], []))
                 uv_i.append(uv)
                 uv_j.append((u, v))
                 colors.append(rgb)
     return out
+
+
+def _check_in_image(where: str, uv, image_id: int, sizes_wh: list[tuple[int, int]]) -> None:
+    """A feature position (u, v) outside image `image_id` (1-based) is impossible: HarnessError naming the line."""
+    w, h = sizes_wh[image_id - 1]
+    u, v = uv
+    if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+        raise HarnessError(f"{where}: feature ({u:g}, {v:g}) lies outside image {image_id} ({w}x{h})")
 
 
 def _is_float(token: str) -> bool:
@@ -102,13 +115,15 @@ def load(path: Path) -> Scene:
     """
     folder = require_dir(path, "matches scene folder")
     calib = folder / "calibration.txt"
-    require_file(calib, "calibration file")
-    k = read_numbers(calib, "calibration file")
+    k = read_numbers(calib, "calibration file")  # refuses nan / inf, naming the line
     if k.size != 9:
         raise HarnessError(f"{calib}: expected 9 numbers (3x3 K), got {k.size}")
     K = k.reshape(3, 3)
+    check_intrinsics(calib, K)
     files = _numbered_images(folder)
     n = len(files)
+    images = [read_image(f) for f in files]  # first: feature positions are checked against the image sizes
+    sizes_wh = [(image.shape[1], image.shape[0]) for image in images]
 
     matching_files = sorted(folder.glob("matching*.txt"))
     if not matching_files:
@@ -121,7 +136,7 @@ def load(path: Path) -> Scene:
         image_id = int(m.group(1))
         if not 1 <= image_id <= n:
             raise HarnessError(f"{mf}: refers to image {image_id}, but the folder has images 1..{n}")
-        for j, (uv_i, uv_j, colors) in parse_matching_file(mf, image_id, n).items():
+        for j, (uv_i, uv_j, colors) in parse_matching_file(mf, image_id, sizes_wh).items():
             a, b = image_id - 1, j - 1
             if a > b:  # store pairs with i < j
                 a, b, uv_i, uv_j = b, a, uv_j, uv_i
@@ -138,8 +153,7 @@ def load(path: Path) -> Scene:
         )
         for pair, (uv_i, uv_j, colors) in sorted(collected.items())
     }
-    images = [read_image(f) for f in files]
-    return Scene(
+    return check_scene(folder, Scene(
         name=folder.name,
         image_names=[f.name for f in files],
         images=images,
@@ -153,4 +167,4 @@ def load(path: Path) -> Scene:
             params={"n_pairs": len(matches)},
         ),
         matches=matches,
-    )
+    ))
