@@ -443,6 +443,8 @@ def _coerce_options(trajectory: str, given: dict) -> dict:
             value = int(value)
         else:
             value = float(value)
+            if not np.isfinite(value):
+                raise HarnessError(f"synthetic: option {key}={value} must be a finite number")
         options[key] = value
     if options["n_views"] < 2:
         raise HarnessError(f"synthetic: n_views={options['n_views']} must be at least 2")
@@ -487,11 +489,7 @@ def load(
     path = cache_dir() / f"{key}.npz"
     arrays = None
     if options["cache"] and path.is_file():
-        try:
-            with np.load(path) as f:
-                arrays = {k: f[k] for k in ("images", "depth", "K", "world_from_cam", "points")}
-        except Exception:  # a corrupt cache file is regenerated, not fatal
-            arrays = None
+        arrays = _read_cache(path, options)
     if arrays is None:
         arrays = generate(trajectory, options)
         if options["cache"]:
@@ -509,6 +507,25 @@ def load(
         depth=arrays["depth"],
         points=arrays["points"],
     )
+
+
+def _read_cache(path: Path, options: dict) -> dict | None:
+    """The cached arrays, or None (regenerate) when the file is unreadable, of the wrong shapes or not finite.
+
+    Depth may hold inf (a ray that hit nothing) but never nan; every other float array must be finite.
+    """
+    n, h, w = options["n_views"], options["height"], options["width"]
+    shapes = {"images": (n, h, w, 3), "depth": (n, h, w), "K": (n, 3, 3), "world_from_cam": (n, 4, 4)}
+    try:
+        with np.load(path) as f:
+            arrays = {k: f[k] for k in ("images", "depth", "K", "world_from_cam", "points")}
+    except Exception:  # numpy raises ValueError/OSError/EOFError/BadZipFile depending on the damage
+        return None
+    if any(arrays[k].shape != shape for k, shape in shapes.items()) or arrays["images"].dtype != np.uint8:
+        return None
+    if np.isnan(arrays["depth"]).any() or not all(np.isfinite(arrays[k]).all() for k in ("K", "world_from_cam", "points")):
+        return None
+    return arrays
 
 
 def _write_atomic(path: Path, arrays: dict) -> None:
