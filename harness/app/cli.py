@@ -6,6 +6,7 @@ Errors caused by the user's input print one line (`error: ...`) and exit with st
 from __future__ import annotations
 
 import functools
+import signal
 import shutil
 import subprocess
 import sys
@@ -36,9 +37,13 @@ def user_errors(fn):
                 raise
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
-        except KeyboardInterrupt:
-            click.echo("interrupted: results written with status 'interrupted'", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", signal.SIGINT)
+            if getattr(exc, "written", False):
+                click.echo("interrupted: results written with status 'interrupted'", err=True)
+            else:
+                click.echo("interrupted: nothing was written", err=True)
+            sys.exit(128 + int(signum))
 
     return wrapper
 
@@ -49,8 +54,15 @@ def _check_datasets_package() -> None:
     check_datasets_package()
 
 
+def _version() -> str:
+    from harness import __version__
+
+    return __version__
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--debug", is_flag=True, help="Show full tracebacks instead of one-line errors.")
+@click.version_option(_version(), "--version", prog_name="harness", message="%(prog)s %(version)s")
 def main(debug: bool) -> None:
     """Pose-estimation experiment harness: run methods on scenes, score them, record them for Rerun."""
 
@@ -78,11 +90,44 @@ def list_cmd(data_root: str | None) -> None:
     click.echo("any folder: " + ", ".join(f"{f}:PATH" for f in registry.FORMATS))
 
 
+@main.command("options")
+@click.argument("method", required=False)
+@user_errors
+def options_cmd(method: str | None) -> None:
+    """List every option of METHOD (or of every method): type, default, choices or range, help, and presets."""
+    from harness.app import registry
+    from harness.core.options import describe_options
+
+    names = [method] if method else list(registry.METHODS)
+    for k, name in enumerate(names):
+        cls = registry.method_class(name)
+        if k:
+            click.echo("")
+        click.echo(f"{name}: {cls.description}")
+        click.echo("  presets: " + ", ".join(
+            p + (f" ({', '.join(f'{a}={b}' for a, b in v.items())})" if v and len(v) <= 4 else f" ({len(v)} changes)" if v else "")
+            for p, v in cls.presets.items()))
+        if cls.init_option:
+            click.echo(f"  first stage: {cls.init_option}=<method>|<results.json> (also {', '.join(cls.init_builtin)});"
+                       f" configure it with --set init.preset=P, --set init.KEY=VALUE")
+        for info in describe_options(cls.Options):
+            allowed = ""
+            if info.choices:
+                allowed = f" [{'|'.join(map(str, info.choices))}]"
+            elif info.minimum is not None or info.maximum is not None:
+                lo = "" if info.minimum is None else f"{info.minimum} <= "
+                hi = "" if info.maximum is None else f" <= {info.maximum}"
+                allowed = f" [{lo}x{hi}]"
+            default = ",".join(map(str, info.default)) if isinstance(info.default, list) else info.default
+            click.echo(f"  {info.name} ({info.type}, default {default}){allowed}: {info.help}")
+
+
 def _common_run_options(fn):
     for opt in reversed([
         click.option("--preset", default="default", show_default=True, help="Named method configuration."),
         click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-                     help="Override a method option, or a loader option as dataset.KEY=VALUE (repeatable)."),
+                     help="Override a method option (`harness options METHOD` lists them), a loader option as "
+                          "dataset.KEY=VALUE, or a first stage's as init.KEY=VALUE (repeatable)."),
         click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"])),
         click.option("--out", "out_dir", default="recordings", show_default=True, type=click.Path(file_okay=False),
                      help="Output folder for .rrd/.json/.npz."),
@@ -98,21 +143,30 @@ def _common_run_options(fn):
 @_common_run_options
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--json", "json_path", default=None, type=click.Path(dir_okay=False), help="Also write the results JSON here.")
+@click.option("--init-from", "init_from", default=None, type=click.Path(dir_okay=False),
+              help="Two-step run: start from this results JSON's poses (the same as --set init=PATH).")
+@click.option("--force", is_flag=True, help="Overwrite result files that exist (refused otherwise).")
 @click.option("--spawn", is_flag=True, help="Open the recording in the Rerun viewer afterwards.")
 @user_errors
-def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_path, spawn) -> None:
+def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_path, init_from, force, spawn) -> None:
     """Run one method on one dataset; write a recording, results JSON and poses; print the metrics."""
     from harness.app import runner
     from harness.app.config import parse_overrides
 
     _check_datasets_package()
     debug = click.get_current_context().find_root().params.get("debug", False)
-    req = runner.RunRequest(method=method, dataset=dataset, preset=preset, overrides=parse_overrides(sets),
+    overrides = parse_overrides(sets)
+    if init_from:
+        if "init" in overrides and overrides["init"] != init_from:
+            raise HarnessError(f"--init-from {init_from} and --set init={overrides['init']}: give one of them")
+        overrides["init"] = init_from
+    req = runner.RunRequest(method=method, dataset=dataset, preset=preset, overrides=overrides,
                             seed=seed, device=device, out_dir=Path(out_dir), data_root=data_root,
-                            json_path=Path(json_path) if json_path else None, debug=debug)
+                            json_path=Path(json_path) if json_path else None, debug=debug, force=force)
+    prepared = runner.prepare(req)  # every check on the input, before the live display and before any write
     console = _console()
     with console.status(f"[bold]{method}[/] on [bold]{dataset}[/] ..."):
-        results = runner.run(req)
+        results = runner.run(prepared)
     _print_run(results)
     if spawn:
         _open_viewer(Path(results["recording"]))

@@ -171,15 +171,41 @@ def read_rrd_rows(path: str | Path) -> dict[str, dict[str, int]]:
     return rows
 
 
-def repair_rrd(src: str | Path, dst: str | Path) -> None:
-    """Rewrite the readable part of a truncated .rrd (a run killed mid-write) to `dst`.
+def repair_rrd(src: str | Path, dst: str | Path) -> int:
+    """Rewrite the readable part of a truncated .rrd (a run killed mid-write) to `dst`; returns the chunks kept.
 
     Runs `python -m rerun_cli rrd merge --continue-on-error -o dst src` (the Rerun CLI shipped in rerun-sdk).
+    Refuses (HarnessError, nothing written) a missing file, and input with no readable message (garbage, empty).
     """
+    from harness.core.errors import HarnessError
+
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise HarnessError(f"{src}: no such recording")
+    n_chunks, reason = 0, "no readable message"
+    try:
+        for _ in _stream_chunks(src):
+            n_chunks += 1
+    except Exception as exc:  # noqa: BLE001 - the SDK raises several types for unreadable input; a truncated
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__  # tail still counts what came before
+    if n_chunks == 0:
+        raise HarnessError(f"{src}: not a readable Rerun recording ({reason}); nothing written")
     cmd = [sys.executable, "-m", "rerun_cli", "rrd", "merge", "--continue-on-error", "-o", str(dst), str(src)]
     result = subprocess.run(cmd, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise RuntimeError(f"{src}: rerun rrd merge failed: {result.stderr.strip().splitlines()[-1:]}")
+    if result.returncode != 0 or not dst.is_file():
+        raise HarnessError(f"{src}: rerun rrd merge failed: {result.stderr.strip().splitlines()[-1:]}")
+    return n_chunks
+
+
+def _stream_chunks(path: Path):
+    """Chunks of a .rrd, also of one without a footer, up to its last complete message."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        yield from RrdReader(str(path)).stream()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -145,6 +145,15 @@ def resolve_dataset(name: str, root: str | os.PathLike | None = None) -> Resolve
     return ResolvedDataset(name, spec.loader, path, dict(spec.options))
 
 
+def load_scene_resolved(resolved: ResolvedDataset, options: dict):
+    """Load a resolved dataset with already-checked loader options (runner.prepare resolved both)."""
+    fn = import_target(resolved.loader)
+    scene = fn(resolved.path, **options) if resolved.path is not None else fn(**options)
+    scene.name = resolved.name
+    scene.provenance.params = {**scene.provenance.params, **options}
+    return scene
+
+
 def load_scene(name: str, root: str | os.PathLike | None = None, options: dict | None = None):
     """Load a scene by name (or FORMAT:PATH) with loader options (the user's `dataset.*` keys).
 
@@ -153,9 +162,5 @@ def load_scene(name: str, root: str | os.PathLike | None = None, options: dict |
     from harness.app.config import resolve_loader_options
 
     resolved = resolve_dataset(name, root)
-    fn = import_target(resolved.loader)
-    opts = resolve_loader_options(name, fn, resolved.options, options or {})
-    scene = fn(resolved.path, **opts) if resolved.path is not None else fn(**opts)
-    scene.name = name
-    scene.provenance.params = {**scene.provenance.params, **opts}
-    return scene
+    opts = resolve_loader_options(name, import_target(resolved.loader), resolved.options, options or {})
+    return load_scene_resolved(resolved, opts)

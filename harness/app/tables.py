@@ -20,22 +20,43 @@ COLUMNS = [
 ]
 
 
-def load_results(paths: list[str | Path]) -> list[dict]:
-    """Read result JSONs (files, or folders searched recursively for *.json run files)."""
+def _is_run(obj) -> bool:
+    return (isinstance(obj, dict) and isinstance(obj.get("method"), str) and isinstance(obj.get("dataset"), str)
+            and obj.get("status") in ("ok", "failed", "interrupted", "running")
+            and isinstance(obj.get("metrics", {}), dict) and isinstance(obj.get("time_s", {}), dict))
+
+
+def load_results(paths: list[str | Path], warn=None) -> list[dict]:
+    """Read result JSONs (files, or folders searched recursively for run files).
+
+    A file that is not a results JSON (unreadable, not JSON, another JSON shape) is skipped with a one-line
+    warning naming it (`warn(message)`, default: stderr); the table is built from the rest. A bench's
+    results.json given as a file stands for its runs. HarnessError only when nothing readable is left.
+    """
+    import sys
+
+    warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
     results = []
     for p in map(Path, paths):
-        files = sorted(p.rglob("*.json")) if p.is_dir() else [p]
+        if not p.exists():
+            warn(f"{p}: no such file or folder, skipped")
+            continue
+        files = sorted(f for f in p.rglob("*.json") if f.name != "results.json") if p.is_dir() else [p]
         for f in files:
             try:
-                obj = json.loads(f.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise HarnessError(f"{f}: not a readable results JSON ({exc.__class__.__name__})") from None
-            if isinstance(obj, dict) and "method" in obj and "status" in obj:
+                obj = json.loads(f.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+                warn(f"{f}: not a readable results JSON ({exc.__class__.__name__}), skipped")
+                continue
+            if _is_run(obj):
                 results.append(obj)
-            elif isinstance(obj, dict) and "runs" in obj and not p.is_dir():
-                results.extend(obj["runs"])  # a bench's results.json (inside a folder its runs are read directly)
-            elif not p.is_dir() and "runs" not in obj:
-                raise HarnessError(f"{f}: not a harness results JSON (no 'method'/'status' keys)")
+            elif isinstance(obj, dict) and isinstance(obj.get("runs"), list):
+                runs = [r for r in obj["runs"] if _is_run(r)]
+                if len(runs) < len(obj["runs"]):
+                    warn(f"{f}: {len(obj['runs']) - len(runs)} entries are not run results, skipped")
+                results.extend(runs)
+            else:
+                warn(f"{f}: not a harness results JSON (no method/dataset/status), skipped")
     if not results:
         raise HarnessError(f"no results found in {', '.join(map(str, paths))}")
     return results
@@ -58,7 +79,7 @@ def summarise(results: list[dict]) -> list[dict]:
         groups[(r["dataset"], r["method"] + ("" if r.get("preset", "default") == "default" else f"[{r['preset']}]"))].append(r)
     rows = []
     for (dataset, method), runs in groups.items():
-        ok = [r for r in runs if r["status"] == "ok"]
+        ok = [r for r in runs if r["status"] == "ok" and isinstance(r.get("n_images"), int)]
         reg = [f"{r['n_registered']}/{r['n_images']}" for r in ok]
         row = {
             "dataset": dataset,

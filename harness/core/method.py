@@ -7,6 +7,7 @@ A method is a subclass of `Method` with:
     min_images               fewest images it can work with (the runner refuses smaller scenes before running)
     init_option              name of the option that may name an earlier stage (a method or a results JSON), or
                              None; the runner runs that stage first and passes its poses as `inputs.initial`
+    init_builtin             values of that option the method handles itself (e.g. identity, noise, reference)
     reference_needs(opts)    the reference keys (harness.core.scene.REFERENCE_KEYS) it reads with these options
     __init__(options, device, seed)
     run(inputs, recorder, probe) -> MethodResult
@@ -88,6 +89,7 @@ class Method:
     presets: ClassVar[dict[str, dict]] = {"default": {}}
     min_images: ClassVar[int] = 2
     init_option: ClassVar[str | None] = None
+    init_builtin: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, options: Options, device: str = "cpu", seed: int = 0) -> None:
         if not isinstance(options, self.Options):
