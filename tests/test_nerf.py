@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -10,8 +9,10 @@ import pytest
 import torch
 
 from harness.core.geometry import invert_pose, intrinsics_matrix, look_at, project, se3_exp as se3_exp_np
+from harness.core.method import run_on_scene
 from harness.core.metrics import barf_errors
-from harness.core.scene import Provenance, Scene
+from harness.core.recorder import NullRecorder
+from harness.core.scene import InitialEstimate, Provenance, Scene
 from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
 from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
 from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
@@ -19,12 +20,6 @@ from methods.nerf.rays import camera_directions, intersect_box, ndc_from_points,
 from methods.nerf.render import composite, sample_deltas
 from methods.nerf.trainer import NerfTrainer, Space
 
-from tests.conftest import require_data
-
-
-class NullRecorder:
-    def __getattr__(self, name):
-        return lambda *a, **k: None
 
 
 def orbit_poses(n: int, radius: float = 4.0) -> np.ndarray:
@@ -151,7 +146,7 @@ def _tiny_trainer(refine=True, learn_focal=False, steps=10):
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 1, (n, h, w, 3)).astype(np.float32)
     K = np.repeat(intrinsics_matrix(20.0, 20.0, 5.5, 5.5)[None], n, 0)
-    cfg = {**Barf.presets["default"], "steps": steps, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}
+    cfg = Barf.resolve("default", {"steps": steps, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}).to_dict()
     fixed = np.array([True, False, False, False])
     return NerfTrainer(cfg, images, K, orbit_poses(n), np.ones(n, bool), fixed, Space("box", 1.5), "cpu", 0,
                        refine, learn_focal, True)
@@ -221,13 +216,22 @@ REDUCED = {"steps": 20, "n_rays": 96, "n_samples": 12, "grid_resolutions": [8, 1
            "render_every": 20, "progress": False, "max_size": 16}
 
 
+def run_probe(scene: Scene, recorder=None):
+    """The runner's probe on `scene`'s reference (the test's side: it may read the reference)."""
+    from harness.app.evaluation import RunProbe
+
+    _, reference = scene.split()
+    return RunProbe(reference, scene.K, [scene.image_size(i) for i in range(scene.n_images)],
+                    recorder or NullRecorder())
+
+
 @pytest.mark.parametrize("cls", [Barf, NerfMM, Nerf])
 def test_reduced_run_each_method(cls):
     scene = tiny_scene()
-    cfg = {**cls.presets["default"], **REDUCED}
+    overrides = dict(REDUCED)
     if cls is not Nerf:
-        cfg.update(init="noise", init_noise=0.02)
-    result = cls(cfg, "cpu", 0).run(scene, NullRecorder())
+        overrides.update(init="noise", init_noise=0.02)
+    result = run_on_scene(cls.create("default", **overrides), scene)
     assert result.registered.all()
     assert np.all(np.isfinite(result.world_from_cam))
     assert result.stats["iters_per_s"] > 0 and np.isfinite(result.stats["psnr_train"])
@@ -240,39 +244,58 @@ def test_reduced_run_each_method(cls):
         assert result.K is not None and result.stats["focal_scale"] > 0
 
 
+def test_reference_needs_follow_init():
+    assert Barf.reference_needs(Barf.resolve()) == frozenset()  # identity
+    assert Barf.reference_needs(Barf.resolve("refine", {"init": "sfm"})) == frozenset()
+    assert Barf.reference_needs(Barf.resolve(overrides={"init": "noise"})) == {"poses"}
+    assert Nerf.reference_needs(Nerf.resolve()) == {"poses"}  # init=reference
+    assert Barf.init_option == "init" and set(Barf.init_builtin) == {"identity", "noise", "reference"}
+
+
+def test_bad_option_values_are_refused_before_a_run():
+    from harness.core.errors import HarnessError
+
+    for key, value in (("space", "cube"), ("field", "hash"), ("ndc_bounds", "depth"), ("pose_pivot", "x"),
+                       ("triplane_combine", "sum"), ("steps", 0), ("edge_fraction", 1.5), ("n_rays", -1)):
+        with pytest.raises(HarnessError, match=key):
+            Barf.create("default", **{key: value})
+
+
 def test_same_seed_same_numbers():
     scene = tiny_scene(n=4)
-    cfg = {**Barf.presets["default"], **REDUCED, "steps": 10, "init": "noise"}
-    a = Barf(cfg, "cpu", 3).run(scene, NullRecorder())
-    b = Barf(cfg, "cpu", 3).run(scene, NullRecorder())
+    overrides = {**REDUCED, "steps": 10, "init": "noise"}
+    a = run_on_scene(Barf.create("default", seed=3, **overrides), scene)
+    b = run_on_scene(Barf.create("default", seed=3, **overrides), scene)
     assert np.array_equal(a.world_from_cam, b.world_from_cam)
 
 
-def test_init_from_results_json_and_holdout(tmp_path):
+def test_init_from_an_earlier_stage_and_holdout():
     scene = tiny_scene()
     start = perturb_poses(scene.world_from_cam, 0.01, np.random.default_rng(2))
     registered = np.array([True, True, True, True, False, True])
-    np.savez(tmp_path / "run.npz", world_from_cam=start, registered=registered, K=scene.K,
-             ref_world_from_cam=scene.world_from_cam)
-    (tmp_path / "run.json").write_text(json.dumps({"n_images": scene.n_images}))
-    cfg = {**Nerf.presets["default"], **REDUCED, "init": str(tmp_path / "run.json"), "holdout_every": 3,
-           "test_pose_steps": 5}
-    result = Nerf(cfg, "cpu", 0).run(scene, NullRecorder())
+    initial = InitialEstimate(start, registered, K=scene.K, source="run.json")
+    method = Nerf.create("default", **REDUCED, init="run.json", holdout_every=3, test_pose_steps=5)
+    assert Nerf.reference_needs(method.options) == frozenset()  # another stage's poses: no reference read
+    probe = run_probe(scene)
+    result = run_on_scene(method, scene, probe=probe, initial=initial)
     # image 4 was not registered by the earlier run; 0 and 3 are held out
     assert result.registered.tolist() == [False, True, True, False, False, True]
     assert np.allclose(result.world_from_cam[result.registered], start[result.registered], atol=1e-5)
-    assert np.isfinite(result.stats["psnr_test"])
+    psnr_test = probe.summary()["psnr_test"]
+    assert np.isfinite(psnr_test["psnr"]) and psnr_test["views"] == [0, 3]
+    assert "psnr_test" not in result.stats
 
 
-def test_bad_init_is_one_line_error(tmp_path):
+def test_init_stage_without_initial_poses_is_one_line_error():
     from harness.core.errors import HarnessError
 
-    cfg = {**Barf.presets["default"], **REDUCED, "init": str(tmp_path / "missing.json")}
-    with pytest.raises(HarnessError, match="not found"):
-        Barf(cfg, "cpu", 0).run(tiny_scene(), NullRecorder())
-    cfg["init"] = "no-such-method"
-    with pytest.raises(HarnessError, match="init=no-such-method"):
-        Barf(cfg, "cpu", 0).run(tiny_scene(), NullRecorder())
+    # the runner resolves a method name or a results .json into inputs.initial; without it the method refuses
+    for init in ("missing.json", "no-such-method"):
+        with pytest.raises(HarnessError, match=f"init={init}"):
+            run_on_scene(Barf.create("default", **REDUCED, init=init), tiny_scene())
+    wrong = InitialEstimate(np.repeat(np.eye(4)[None], 3, 0), np.ones(3, bool))
+    with pytest.raises(HarnessError, match="3 images"):
+        run_on_scene(Barf.create("default", **REDUCED, init="sfm"), tiny_scene(), initial=wrong)
 
 
 def test_object_pivot_orbits_about_the_looked_at_point():
@@ -311,8 +334,7 @@ def test_fix_first_pins_the_first_training_camera(monkeypatch):
     monkeypatch.setattr(trainer_mod, "NerfTrainer", Spy)
     scene = tiny_scene(n=4)
     for init, fix in (("noise", False), ("reference", True)):
-        cfg = {**Barf.presets["default"], **REDUCED, "steps": 2, "init": init, "fix_first": fix}
-        Barf(cfg, "cpu", 0).run(scene, NullRecorder())
+        run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init, "fix_first": fix}), scene)
     assert seen["noise"].sum() == 0
     assert seen["reference"].tolist() == [True, False, False, False]
 
@@ -321,15 +343,35 @@ def test_recording_has_camera_steps_renders_and_curves(tmp_path):
     from harness.app.recording import Recorder, read_rrd_rows
 
     scene = tiny_scene(n=4)
-    cfg = {**Barf.presets["default"], **REDUCED, "init": "noise", "render_every": 10}
     path = tmp_path / "barf.rrd"
     with Recorder(path, method="barf") as rec:
-        Barf(cfg, "cpu", 0).run(scene, rec)
+        probe = run_probe(scene, rec)
+        run_on_scene(Barf.create("default", **{**REDUCED, "render_every": 10}, init="noise"), scene, rec, probe)
     rows = read_rrd_rows(path)
     view = 2  # the middle training image
-    for entity in ["metrics/barf_rot_deg", "metrics/loss", "metrics/psnr_train", "metrics/c2f_alpha",
+    for entity in ["metrics/eval/barf_rot_deg", "metrics/loss", "metrics/psnr_train", "metrics/c2f_alpha",
                    f"render/{view}/rgb", f"render/{view}/depth", "world/barf/cam_1"]:
         assert rows.get(entity, {}).get("step", 0) >= 2, entity
+    curve = probe.summary()["curves"]["barf"]
+    assert curve["step"] == [0, 10, 20] and all(np.isfinite(curve["barf_rot_deg"]))
+
+
+def test_refinement_lowers_the_pose_error():
+    # BARF's noise protocol on the tiny ball (field warm-up at the noisy poses, then a small pose lr): the error
+    # of the result against the reference is below that of the noisy start, and the probe's curve says the same
+    scene = tiny_scene()
+    probe = run_probe(scene)
+    method = Barf.create("default", **{**REDUCED, "steps": 100, "log_every": 25}, init="noise", init_noise=0.1,
+                         pose_warmup=0.3, lr_pose=5e-3, lr_pose_end=1e-3)
+    result = run_on_scene(method, scene, probe=probe)
+    noisy = perturb_poses(scene.world_from_cam, 0.1, np.random.default_rng(0))  # the method's start (seed 0)
+    rot_start, _ = barf_errors(noisy, scene.world_from_cam)
+    rot_end, _ = barf_errors(result.world_from_cam, scene.world_from_cam, result.registered)
+    assert rot_end.mean() < 0.9 * rot_start.mean()
+    curve = probe.summary()["curves"]["barf"]
+    assert curve["step"] == [0, 25, 50, 75, 100]
+    assert curve["barf_rot_deg"][0] == pytest.approx(rot_start.mean())
+    assert curve["barf_rot_deg"][-1] == pytest.approx(rot_end.mean())
 
 
 # --------------------------------------------------------------------------------------------------
@@ -433,27 +475,29 @@ def _ndc_scene(n: int = 4, size: int = 24) -> Scene:
                  bounds=np.tile([5.0, 7.0], (n, 1)))
 
 
-def test_ndc_bounds_sources_of_an_init_run(tmp_path):
+def test_ndc_bounds_sources_of_an_init_run():
     from harness.core.errors import HarnessError
 
     scene = _ndc_scene()
     start = scene.world_from_cam * np.array([1, 1, 1, 3.0])  # the init run's own scale: 3x the reference
     start[:, 3, 3] = 1.0
     plane = np.column_stack([np.random.default_rng(0).uniform(-2, 2, (300, 2)), np.full(300, 18.0)])
-    np.savez(tmp_path / "pts.npz", world_from_cam=start, registered=np.ones(4, bool), K=scene.K, points=plane)
-    np.savez(tmp_path / "nopts.npz", world_from_cam=start, registered=np.ones(4, bool), K=scene.K)
-    for name in ("pts", "nopts"):
-        (tmp_path / f"{name}.json").write_text(json.dumps({"n_images": 4}))
-    base = {**Barf.presets["refine"], **REDUCED, "max_size": 24, "space": "ndc"}
-    res = Barf({**base, "init": str(tmp_path / "pts.json")}, "cpu", 0).run(scene, NullRecorder())
+    with_points = InitialEstimate(start, np.ones(4, bool), K=scene.K, points=plane, source="pts.json")
+    without_points = InitialEstimate(start, np.ones(4, bool), K=scene.K, source="nopts.json")
+
+    def run(initial, **overrides):
+        method = Barf.create("refine", **{**REDUCED, "max_size": 24, "space": "ndc", **overrides})
+        return run_on_scene(method, scene, initial=initial)
+
+    res = run(with_points, init="pts.json")
     assert res.stats["ndc_bounds_source"] == "points"
     assert 0.7 * 18 < res.stats["ndc_near"] < 18 < res.stats["ndc_far"] < 1.3 * 18  # init's scale, not 6
-    res = Barf({**base, "init": str(tmp_path / "nopts.json")}, "cpu", 0).run(scene, NullRecorder())
+    res = run(without_points, init="nopts.json")
     assert res.stats["ndc_bounds_source"] == "flow" and res.stats["ndc_near"] < 18 < res.stats["ndc_far"]
-    res = Barf({**base, "init": "identity"}, "cpu", 0).run(scene, NullRecorder())
+    res = run(None, init="identity")
     assert res.stats["ndc_bounds_source"] == "scene" and res.stats["ndc_near"] == pytest.approx(4.5)
     with pytest.raises(HarnessError, match="ndc_bounds=scene"):
-        Barf({**base, "init": str(tmp_path / "pts.json"), "ndc_bounds": "scene"}, "cpu", 0).run(scene, NullRecorder())
+        run(with_points, init="pts.json", ndc_bounds="scene")
 
 
 def test_pose_prior_holds_poses_near_the_init():

@@ -156,6 +156,4 @@ def make_field(kind: str, config: dict, seed: int) -> torch.nn.Module:
         return GridField(tuple(config["grid_resolutions"]), int(config["grid_channels"]), int(config["width"]), seed)
     if kind == "mlp":
         return MLPField(int(config["n_freqs"]), int(config["width"]), int(config["depth"]))
-    from harness.core.errors import HarnessError
-
-    raise HarnessError(f"nerf field '{kind}': expected triplane, grid or mlp")
+    raise ValueError(f"nerf field '{kind}': expected triplane, grid or mlp")  # NerfOptions.field's choices
