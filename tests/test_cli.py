@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -11,9 +12,11 @@ from click.testing import CliRunner
 
 from harness.app import registry, runner
 from harness.app.cli import main
-from harness.app.config import coerce, parse_overrides, resolve_method_config
+from harness.app.config import parse_overrides, resolve_method_config
+from harness.core.options import coerce_like as coerce
 from harness.core.errors import HarnessError
-from harness.core.method import MethodResult
+from harness.core.method import Method, MethodResult
+from harness.core.options import Options, option
 from harness.app.tables import load_results, markdown_table
 
 TINY = ["--set", "dataset.n_views=6", "--set", "dataset.width=160", "--set", "dataset.height=120"]
@@ -101,27 +104,34 @@ def test_config_coercion():
 # independently of any real method.
 
 
-class _ReferenceMethod:
-    """Returns the reference poses, a known similarity away, with image 1 unregistered."""
+@dataclasses.dataclass(frozen=True)
+class _OracleOptions(Options):
+    interrupt: bool = option(False, "raise KeyboardInterrupt inside run")
+    fail: bool = option(False, "raise a numerical error inside run")
+
+
+class _ReferenceMethod(Method):
+    """Returns the reference poses (declared: "poses"), a known similarity away, with image 1 unregistered."""
 
     name = "oracle"
     description = "test only"
-    presets = {"default": {"interrupt": False, "fail": False}}
+    Options = _OracleOptions
 
-    def __init__(self, config, device, seed):
-        self.config = config
+    @classmethod
+    def reference_needs(cls, options):
+        return frozenset({"poses"})
 
-    def run(self, scene, recorder):
+    def run(self, inputs, recorder, probe):
         recorder.set_step(0)
         recorder.log_scalar("loss", 1.0)
-        if self.config["interrupt"]:
+        if self.options.interrupt:
             raise KeyboardInterrupt
-        if self.config["fail"]:
+        if self.options.fail:
             raise FloatingPointError("solver diverged\nsecond line")
         from harness.core.geometry import apply_sim3_to_poses, so3_exp
 
-        est = apply_sim3_to_poses(scene.world_from_cam, so3_exp(np.array([0.1, 0.2, 0.3])), np.array([1.0, 2, 3]), 2.5)
-        registered = np.ones(scene.n_images, bool)
+        est = apply_sim3_to_poses(inputs.reference.poses(), so3_exp(np.array([0.1, 0.2, 0.3])), np.array([1.0, 2, 3]), 2.5)
+        registered = np.ones(inputs.n_images, bool)
         registered[1] = False
         return MethodResult(est, registered, time_s={"solve": 0.01})
 

@@ -13,12 +13,9 @@ import pytest
 rr = pytest.importorskip("rerun")
 
 from harness.core.geometry import intrinsics_matrix, look_at  # noqa: E402
-from harness.app.recording import (  # noqa: E402
-    Recorder,
-    flow_to_rgb,
-    read_rrd_rows,
-    repair_rrd,
-)
+from harness.app.recording import Recorder, read_rrd_rows, repair_rrd  # noqa: E402
+from methods.flow.visual import flow_to_rgb, log_flow, log_pair  # noqa: E402
+from methods.sfm.visual import log_matches  # noqa: E402
 from harness.core.scene import Provenance, Scene  # noqa: E402
 
 PROJECT = Path(__file__).resolve().parents[1]
@@ -69,11 +66,11 @@ def write_small_recording(path: Path | None, n_steps: int = 7, **kwargs) -> Reco
             rec.log_camera(i, scene.world_from_cam[i], scene.K[i], scene.image_size(i))
         uv = np.random.default_rng(1).uniform(0, 40, (30, 2))
         rec.log_keypoints(0, uv)
-        rec.log_matches(0, 1, scene.images[0], scene.images[1], uv, uv + 3.0, np.arange(30) % 3 > 0, "ransac")
-        rec.log_matches(0, 1, scene.images[0], scene.images[1], uv, uv + 3.0, None, "raw")
+        log_matches(rec, 0, 1, scene.images[0], scene.images[1], uv, uv + 3.0, np.arange(30) % 3 > 0, "ransac")
+        log_matches(rec, 0, 1, scene.images[0], scene.images[1], uv, uv + 3.0, None, "raw")
         flow = np.zeros((48, 64, 2), np.float32)
         flow[..., 0] = 2.0
-        rec.log_flow(0, 1, flow, image=scene.images[0])
+        log_flow(rec, 0, 1, flow, image=scene.images[0])
         for s in range(n_steps):
             rec.set_step(s)
             rec.log_scalar("loss", 1.0 / (s + 1))
@@ -176,8 +173,9 @@ def test_none_path_is_a_no_op(tmp_path):
     assert list(tmp_path.iterdir()) == []
     # ...and it never imports the SDK (or OpenCV), so it costs nothing.
     script = (
-        "import sys, numpy as np; from harness.app.recording import Recorder; r = Recorder(None, method='m'); "
-        "r.set_step(1); r.log_scalar('a', 1); r.log_flow(0, 1, np.zeros((4, 4, 2))); r.close(); "
+        "import sys, numpy as np; from harness.app.recording import Recorder; from methods.flow.visual import log_flow; "
+        "r = Recorder(None, method='m'); r.set_step(1); r.log_scalar('a', 1); log_flow(r, 0, 1, np.zeros((4, 4, 2))); "
+        "r.close(); "
         "print('rerun' in sys.modules, 'cv2' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", script], cwd=PROJECT, capture_output=True, text=True, timeout=120)
@@ -291,32 +289,51 @@ def test_fern_twenty_views_size(tmp_path):
     assert read_rrd_rows(path)[f"images/{len(images) - 1}"] == {"static": 1}
 
 
-def test_relative_pose_view(tmp_path):
-    """log_relative_pose: camera i at the origin, reference and estimated camera j in its frame, the estimate drawn
-    with the reference's baseline length (its direction kept); a failed estimate clears est_j."""
-    from harness.core.geometry import make_pose, so3_exp
+def _translations(path, entity):
     from rerun.chunk import RrdReader
+
+    out = []
+    for c in RrdReader(path).stream():
+        if c.entity_path != entity:
+            continue
+        batch = c.to_record_batch()
+        if "Transform3D:translation" in batch.schema.names:
+            col = batch.column(batch.schema.names.index("Transform3D:translation")).to_pylist()
+            out += [np.asarray(v, np.float64).ravel() for v in col if v is not None]
+    return out
+
+
+def test_relative_pose_view(tmp_path):
+    """The pair/ view: camera i at the origin, camera j as estimated (the method's log_pair) and as the reference
+    (the runner's probe), both at unit baseline in camera i's frame, directions kept: the method never learns the
+    reference's baseline length. A failed estimate clears est_j."""
+    from harness.app.evaluation import RunProbe
+    from harness.core.geometry import invert_pose, make_pose, so3_exp
+    from harness.core.scene import Reference
 
     path = tmp_path / "run.rrd"
     K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
     ref = make_pose(so3_exp(np.array([0.0, 0.05, 0.0])), np.array([2.0, 0.0, 0.5]))
     est = make_pose(so3_exp(np.array([0.0, 0.04, 0.0])), np.array([0.3, 0.0, 0.1]))  # another scale
+    world_from_cam = np.stack([np.eye(4), ref, ref @ ref])
     with Recorder(path, method="transnet") as rec:
+        probe = RunProbe(Reference(world_from_cam), np.stack([K] * 3), [(64, 48)] * 3, rec)
         rec.set_frame(1)
-        rec.log_relative_pose(0, 1, est, ref, K, K, (64, 48))
+        log_pair(rec, 0, 1, est, K, K, (64, 48))
+        probe.relative_pose(0, 1, est)
         rec.set_frame(2)
-        rec.log_relative_pose(1, 2, None, ref, K, K, (64, 48))
+        log_pair(rec, 1, 2, None, K, K, (64, 48))
+        probe.relative_pose(1, 2, None)
     rows = read_rrd_rows(path)
-    for entity in ("pair", "pair/cam_i", "pair/ref_j", "pair/est_j", "pair/baselines"):
+    for entity in ("pair", "pair/cam_i", "pair/ref_j", "pair/est_j", "pair/baseline_est", "pair/baseline_ref"):
         assert entity in rows, f"{entity} missing; have {sorted(rows)}"
     assert rows["pair/ref_j"]["frame"] == 2 and rows["pair/est_j"]["frame"] == 2  # frame 2: pose, then a Clear
-    chunks = [c for c in RrdReader(path).stream() if c.entity_path == "/pair/est_j"]
-    translations = []
-    for c in chunks:
-        batch = c.to_record_batch()
-        if "Transform3D:translation" in batch.schema.names:
-            col = batch.column(batch.schema.names.index("Transform3D:translation")).to_pylist()
-            translations += [np.asarray(v, np.float64).ravel() for v in col if v is not None]
-    (t,) = translations
-    np.testing.assert_allclose(np.linalg.norm(t), np.linalg.norm(ref[:3, 3]), rtol=1e-6)
-    np.testing.assert_allclose(t / np.linalg.norm(t), est[:3, 3] / np.linalg.norm(est[:3, 3]), atol=1e-6)
+    (t,) = _translations(path, "/pair/est_j")
+    np.testing.assert_allclose(np.linalg.norm(t), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(t, est[:3, 3] / np.linalg.norm(est[:3, 3]), atol=1e-6)
+    t_ref = _translations(path, "/pair/ref_j")
+    rel = invert_pose(world_from_cam[0]) @ world_from_cam[1]
+    np.testing.assert_allclose(t_ref[0], rel[:3, 3] / np.linalg.norm(rel[:3, 3]), atol=1e-6)
+    summary = probe.summary()
+    assert summary["pairs"][0][:2] == [0, 1] and summary["pair_rot_err_deg_mean"] == pytest.approx(
+        np.degrees(0.01), rel=1e-3)

@@ -174,27 +174,37 @@ def read_rrd_rows(path: str | Path) -> dict[str, dict[str, int]]:
 def repair_rrd(src: str | Path, dst: str | Path) -> int:
     """Rewrite the readable part of a truncated .rrd (a run killed mid-write) to `dst`; returns the chunks kept.
 
-    Runs `python -m rerun_cli rrd merge --continue-on-error -o dst src` (the Rerun CLI shipped in rerun-sdk).
-    Refuses (HarnessError, nothing written) a missing file, and input with no readable message (garbage, empty).
+    Runs `python -m rerun_cli rrd merge --continue-on-error` (the Rerun CLI shipped in rerun-sdk) into a temporary
+    file beside `dst`, which becomes `dst` only if it holds at least one chunk. A missing file, or input with no
+    readable message (garbage, empty), is refused with one HarnessError line and nothing is written.
     """
+    import os
+    import tempfile
+
     from harness.core.errors import HarnessError
 
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise HarnessError(f"{src}: no such recording")
-    n_chunks, reason = 0, "no readable message"
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".rrd")
+    os.close(fd)
     try:
-        for _ in _stream_chunks(src):
-            n_chunks += 1
-    except Exception as exc:  # noqa: BLE001 - the SDK raises several types for unreadable input; a truncated
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__  # tail still counts what came before
-    if n_chunks == 0:
-        raise HarnessError(f"{src}: not a readable Rerun recording ({reason}); nothing written")
-    cmd = [sys.executable, "-m", "rerun_cli", "rrd", "merge", "--continue-on-error", "-o", str(dst), str(src)]
-    result = subprocess.run(cmd, capture_output=True, text=True)
-    if result.returncode != 0 or not dst.is_file():
-        raise HarnessError(f"{src}: rerun rrd merge failed: {result.stderr.strip().splitlines()[-1:]}")
-    return n_chunks
+        cmd = [sys.executable, "-m", "rerun_cli", "rrd", "merge", "--continue-on-error", "-o", tmp, str(src)]
+        result = subprocess.run(cmd, capture_output=True, text=True)
+        n_chunks = 0
+        if result.returncode == 0 and Path(tmp).stat().st_size > 0:
+            try:
+                n_chunks = sum(1 for _ in _stream_chunks(Path(tmp)))
+            except Exception:  # noqa: BLE001 - nothing readable came out
+                n_chunks = 0
+        if n_chunks == 0:
+            detail = (result.stderr.strip().splitlines() or ["no readable message"])[-1][:200]
+            raise HarnessError(f"{src}: not a readable Rerun recording ({detail}); nothing written")
+        os.replace(tmp, dst)
+        return n_chunks
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _stream_chunks(path: Path):

@@ -31,34 +31,39 @@ def load_results(paths: list[str | Path], warn=None) -> list[dict]:
 
     A file that is not a results JSON (unreadable, not JSON, another JSON shape) is skipped with a one-line
     warning naming it (`warn(message)`, default: stderr); the table is built from the rest. A bench's
-    results.json given as a file stands for its runs. HarnessError only when nothing readable is left.
+    results.json given as a file stands for its runs. When nothing readable is left: one HarnessError line
+    that names the skipped files instead of the warnings.
     """
     import sys
 
-    warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
+    skipped: list[str] = []
     results = []
     for p in map(Path, paths):
         if not p.exists():
-            warn(f"{p}: no such file or folder, skipped")
+            skipped.append(f"{p}: no such file or folder, skipped")
             continue
         files = sorted(f for f in p.rglob("*.json") if f.name != "results.json") if p.is_dir() else [p]
         for f in files:
             try:
                 obj = json.loads(f.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                warn(f"{f}: not a readable results JSON ({exc.__class__.__name__}), skipped")
+                skipped.append(f"{f}: not a readable results JSON ({exc.__class__.__name__}), skipped")
                 continue
             if _is_run(obj):
                 results.append(obj)
             elif isinstance(obj, dict) and isinstance(obj.get("runs"), list):
                 runs = [r for r in obj["runs"] if _is_run(r)]
                 if len(runs) < len(obj["runs"]):
-                    warn(f"{f}: {len(obj['runs']) - len(runs)} entries are not run results, skipped")
+                    skipped.append(f"{f}: {len(obj['runs']) - len(runs)} entries are not run results, skipped")
                 results.extend(runs)
             else:
-                warn(f"{f}: not a harness results JSON (no method/dataset/status), skipped")
+                skipped.append(f"{f}: not a harness results JSON (no method/dataset/status), skipped")
     if not results:
-        raise HarnessError(f"no results found in {', '.join(map(str, paths))}")
+        detail = "; ".join(skipped[:3]) + (f"; and {len(skipped) - 3} more" if len(skipped) > 3 else "")
+        raise HarnessError(detail or f"no results found in {', '.join(map(str, paths))}")
+    emit = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
+    for message in skipped:
+        emit(message)
     return results
 
 

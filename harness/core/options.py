@@ -98,6 +98,12 @@ def type_name(tp: Any) -> str:
     return f"{name} | None" if nullable else name
 
 
+def _show(value: Any) -> str:
+    """A value as typed, or its repr where it holds characters a terminal would not show (a BOM, a tab)."""
+    text = str(value)
+    return text if text.isprintable() else repr(text)
+
+
 def _scalar(key: str, value: Any, tp: type) -> Any:
     """`value` (a command-line string or a typed value) as `tp` (bool/int/float/str); HarnessError otherwise."""
     if isinstance(value, str):
@@ -107,38 +113,38 @@ def _scalar(key: str, value: Any, tp: type) -> Any:
                 return True
             if text.lower() in _FALSE:
                 return False
-            raise HarnessError(f"option {key}={value!r}: expected true or false")
+            raise HarnessError(f"option {key}={_show(value)}: expected bool (true or false)")
         if tp is int:
             try:
                 return int(text)
             except ValueError:
-                raise HarnessError(f"option {key}={value!r}: expected an integer") from None
+                raise HarnessError(f"option {key}={_show(value)}: expected int") from None
         if tp is float:
             try:
                 return float(text)
             except ValueError:
-                raise HarnessError(f"option {key}={value!r}: expected a number") from None
+                raise HarnessError(f"option {key}={_show(value)}: expected float (a number)") from None
         return value
     if tp is bool:
         if isinstance(value, bool):
             return value
-        raise HarnessError(f"option {key}={value!r}: expected true or false, got {type(value).__name__}")
+        raise HarnessError(f"option {key}={_show(value)}: expected bool, got {type(value).__name__}")
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
         if hasattr(value, "dtype") and getattr(value.dtype, "kind", "") in "iu":  # numpy integers
             return int(value)
-        raise HarnessError(f"option {key}={value!r}: expected an integer, got {type(value).__name__}")
+        raise HarnessError(f"option {key}={_show(value)}: expected int, got {type(value).__name__}")
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
         if hasattr(value, "dtype") and getattr(value.dtype, "kind", "") in "iuf":
             return float(value)
-        raise HarnessError(f"option {key}={value!r}: expected a number, got {type(value).__name__}")
+        raise HarnessError(f"option {key}={_show(value)}: expected float, got {type(value).__name__}")
     if tp is str:
         if isinstance(value, str):
             return value
-        raise HarnessError(f"option {key}={value!r}: expected a string, got {type(value).__name__}")
+        raise HarnessError(f"option {key}={_show(value)}: expected str, got {type(value).__name__}")
     raise TypeError(f"option {key}: unsupported field type {tp!r}")
 
 
@@ -158,7 +164,7 @@ def coerce_value(key: str, value: Any, tp: Any) -> Any:
         elif isinstance(value, (list, tuple)):
             parts = list(value)
         else:
-            raise HarnessError(f"option {key}={value!r}: expected a comma-separated list of {item.__name__}")
+            raise HarnessError(f"option {key}={_show(value)}: expected a comma-separated list of {item.__name__}")
         return [_scalar(key, p, item) for p in parts]
     return _scalar(key, value, inner)
 
@@ -171,16 +177,16 @@ def _check_field(key: str, value: Any, field: dataclasses.Field) -> None:
         if v is None:
             continue
         if choices is not None and v not in choices:
-            raise HarnessError(f"option {key}={v!r}: not one of {', '.join(map(str, choices))}"
+            raise HarnessError(f"option {key}={_show(v)}: not one of {', '.join(map(str, choices))}"
                                f"{suggest(str(v), [str(c) for c in choices])}")
         lo, hi = meta.get("minimum"), meta.get("maximum")
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             if v != v or v in (float("inf"), float("-inf")):
-                raise HarnessError(f"option {key}={v!r}: expected a finite number")
+                raise HarnessError(f"option {key}={_show(v)}: expected a finite number")
             if lo is not None and v < lo:
-                raise HarnessError(f"option {key}={v!r}: must be at least {lo}")
+                raise HarnessError(f"option {key}={_show(v)}: must be at least {lo}")
             if hi is not None and v > hi:
-                raise HarnessError(f"option {key}={v!r}: must be at most {hi}")
+                raise HarnessError(f"option {key}={_show(v)}: must be at most {hi}")
 
 
 def resolve_options(cls: type[Options], presets: dict[str, dict], preset: str, overrides: dict[str, Any] | None = None,
