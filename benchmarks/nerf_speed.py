@@ -33,14 +33,17 @@ def main() -> None:
     for name in args.methods.split(","):
         cls = classes[name]
         for preset in args.presets.split(","):
-            cfg = dict(cls.presets[preset])
-            m = cls(cfg, "cpu", 0)
-            images, K = m._prepare_images(scene, scene.K)
+            m = cls.create(preset)
+            cfg = m.config
+            inputs, _ = scene.split()
+            images, K = m._prepare_images(inputs, scene.K)
             n = len(images)
             fixed = np.zeros(n, bool)
             fixed[0] = True
+            # the reference poses as the starting poses (a benchmark, not a method: it may read them); their
+            # values do not change the cost of a step
             tr = NerfTrainer(cfg, images, K, scene.world_from_cam, np.ones(n, bool), fixed,
-                             Space("box", float(cfg["bound"])), "cpu", 0, cls.refine_poses, cls.learn_focal,
+                             Space("box", m.options.bound), "cpu", 0, cls.refine_poses, cls.learn_focal,
                              cls.coarse_to_fine)
             tr.it = tr.steps  # all bands open: the steady-state cost
             for _ in range(2):
