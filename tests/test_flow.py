@@ -1,13 +1,19 @@
-"""Tests for methods/flow.py on image pairs with a known warp (exact flow by construction)."""
+"""Tests for the flow family's bottom layers (methods/flow/dense.py, twoview.py) on known warps and motions, and
+for the family's layering (the generic chain imports no estimator)."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import cv2
 import numpy as np
 import pytest
 
+from harness.core.geometry import invert_pose, make_pose, rotation_angle_between, so3_exp
 from methods.flow.dense import (dense_flow, endpoint_error, flow_config, flow_correspondences,
-                          forward_backward_consistent, resize_flow)
+                                forward_backward_consistent, resize_flow)
+from methods.flow.twoview import EpipolarSupportCheck, relative_pose_from_flow
 
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -91,3 +97,43 @@ def test_endpoint_error_known_value():
     assert s["n_valid"] == 15
     assert s["epe_median"] == pytest.approx(3.0)
     assert s["outlier_3px"] == pytest.approx(1 / 15)
+
+
+def _rigid_flow(K: np.ndarray, w: int, h: int, i_from_j: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Exact flow i -> j (h, w, 2) of a scene with smoothly varying depth (3 to 6) in camera i."""
+    rng = np.random.default_rng(seed)
+    depth = cv2.resize(rng.uniform(3.0, 6.0, (4, 5)), (w, h), interpolation=cv2.INTER_CUBIC)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    X = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T * depth[..., None]
+    j_from_i = invert_pose(i_from_j)
+    uv = (X @ j_from_i[:3, :3].T + j_from_i[:3, 3]) @ K.T
+    return (uv[..., :2] / uv[..., 2:] - np.stack([xs, ys], -1)).astype(np.float32)
+
+
+def test_two_view_fit_and_epipolar_support_on_exact_and_random_flow():
+    """An exact rigid flow: the fit recovers the rotation and the translation direction, and nearly all of the flow
+    supports it; a random flow supports no rigid motion, so the edge check scores it low."""
+    w, h = 160, 120
+    K = np.array([[140.0, 0, 79.5], [0, 140.0, 59.5], [0, 0, 1]])
+    i_from_j = make_pose(so3_exp(np.array([0.01, -0.03, 0.02])), np.array([0.3, 0.05, 0.1]))
+    flow = _rigid_flow(K, w, h, i_from_j)
+    cv2.setRNGSeed(0)
+    est, n_inliers, inliers, support = relative_pose_from_flow(flow, K, K, scale="unit")
+    assert n_inliers > 100 and inliers.shape == (n_inliers, 4)
+    assert np.degrees(rotation_angle_between(est[None, :3, :3], i_from_j[None, :3, :3]))[0] < 0.1
+    direction = i_from_j[:3, 3] / np.linalg.norm(i_from_j[:3, 3])
+    assert np.degrees(np.arccos(np.clip(est[:3, 3] @ direction, -1, 1))) < 1.0
+    assert support > 0.95
+    noise = np.random.default_rng(1).uniform(-30, 30, flow.shape).astype(np.float32)
+    cv2.setRNGSeed(0)
+    scores = EpipolarSupportCheck()([(0, 1), (0, 1)], [flow, noise], np.stack([K, K]))
+    assert scores.shape == (2,) and scores[0] == pytest.approx(support) and scores[1] < 0.5
+
+
+def test_chain_imports_no_estimator():
+    """methods.flow.chain is the generic layer: importing it loads neither estimator (the edge check is injected)."""
+    code = ("import sys, methods.flow.chain; "
+            "bad = [m for m in sys.modules if m in ('methods.flow.essential', 'methods.flow.twoview') "
+            "or m.startswith('methods.transnet')]; print(bad); sys.exit(1 if bad else 0)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr

@@ -1,4 +1,4 @@
-"""Tests for methods/transnet (network, data augmentation, training, checkpoint, method) and methods/flow_chain."""
+"""Tests for methods/transnet (network, data augmentation, training, checkpoint, method) and methods/flow/chain."""
 
 from __future__ import annotations
 
@@ -8,15 +8,29 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from harness.core.geometry import invert_pose, is_rotation, make_pose, so3_exp  # noqa: E402
-from harness.core.method import StageTimer  # noqa: E402
-from harness.core.metrics import evaluate_poses  # noqa: E402
-from harness.app.recording import Recorder  # noqa: E402
+from harness.app.evaluation import RunProbe  # noqa: E402
 from harness.app.registry import load_scene  # noqa: E402
-from methods.flow.chain import CHAIN_DEFAULTS, PairEstimate, run_flow_chain  # noqa: E402
+from harness.core.geometry import invert_pose, is_rotation, make_pose, so3_exp  # noqa: E402
+from harness.core.method import StageTimer, run_on_scene  # noqa: E402
+from harness.core.metrics import evaluate_poses  # noqa: E402
+from harness.core.options import resolve_options  # noqa: E402
+from harness.core.probe import NullProbe  # noqa: E402
+from harness.core.recorder import NullRecorder  # noqa: E402
+from methods.flow.chain import ChainOptions, PairEstimate, run_flow_chain  # noqa: E402
 from methods.flow.posegraph import window_edges  # noqa: E402
 from methods.transnet.data import augment, flow_normalised  # noqa: E402
 from methods.transnet.model import TransformationNet, count_parameters  # noqa: E402
+
+
+def _probe_for(scene) -> RunProbe:
+    """The runner's probe on `scene`'s reference (evaluation stats come from its summary)."""
+    _, reference = scene.split()
+    return RunProbe(reference, scene.K, [scene.image_size(k) for k in range(scene.n_images)], NullRecorder())
+
+
+def _chain_options(**values) -> ChainOptions:
+    """Checked chain options (the dataclass defaults with `values`), for run_flow_chain with a test estimator."""
+    return resolve_options(ChainOptions, {"default": {}}, "default", values)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +101,7 @@ def test_flow_normalised_divides_by_focal():
 def test_train_checkpoint_round_trip(tmp_path):
     from methods.transnet.train import TRAIN_PRESETS, load_checkpoint, main
 
-    path = main(dict(TRAIN_PRESETS["tiny"]), tmp_path, "cpu", 0, Recorder(None, method="transnet"))
+    path = main(dict(TRAIN_PRESETS["tiny"]), tmp_path, "cpu", 0, NullRecorder("transnet"))
     assert path.is_file() and path.with_suffix(".json").is_file()
     model, ckpt = load_checkpoint(path)
     assert ckpt["model_config"]["width"] == TRAIN_PRESETS["tiny"]["width"]
@@ -107,30 +121,36 @@ def test_transnet_method_reduced_run(tiny_scene, chain):
 
     if not DEFAULT_CHECKPOINT.is_file():
         pytest.skip("no shipped default checkpoint")
-    method = TransNet({"chain": chain, "window": 2, "flow_max_side": 96}, "cpu", 0)
-    result = method.run(tiny_scene, Recorder(None, method="transnet"))
+    method = TransNet.create(chain=chain, window=2, flow_max_side=96, anchor="reference")
+    probe = _probe_for(tiny_scene)
+    result = run_on_scene(method, tiny_scene, probe=probe)
     assert result.world_from_cam.shape == (5, 4, 4) and result.registered.all()
     assert np.allclose(result.world_from_cam[0], tiny_scene.world_from_cam[0])  # anchored at the known pose
     assert is_rotation(result.world_from_cam[:, :3, :3], atol=1e-6)
-    for key in ("pair_rot_err_deg_mean", "pair_tdir_err_deg_mean", "flow_epe_mean_px", "net_ms_per_pair"):
-        assert np.isfinite(result.stats[key]), key
+    evaluation = probe.summary()
+    for key in ("pair_rot_err_deg_mean", "pair_tdir_err_deg_mean", "flow_epe_mean_px"):
+        assert np.isfinite(evaluation[key]), key
+    assert np.isfinite(result.stats["net_ms_per_pair"])
     assert {"flow", "pose", "chain"} <= set(result.time_s)
 
 
 def test_flow_essential_reduced_run(tiny_scene):
     from methods.flow.essential import FlowEssential
 
-    method = FlowEssential({"chain": "graph", "window": 2, "flow_max_side": 96, "min_inliers": 15}, "cpu", 0)
-    result = method.run(tiny_scene, Recorder(None, method="flow-essential"))
+    method = FlowEssential.create(chain="graph", window=2, flow_max_side=96, min_inliers=15)
+    probe = _probe_for(tiny_scene)
+    result = run_on_scene(method, tiny_scene, probe=probe)
     assert result.registered.all()
-    assert result.stats["pair_rot_err_deg_median"] < 2.0  # exact synthetic scene, 96x72: RANSAC on flow is accurate
-    assert result.stats["pair_tdir_err_deg_median"] < 20.0
+    evaluation = probe.summary()
+    assert evaluation["pair_rot_err_deg_median"] < 2.0  # exact synthetic scene, 96x72: RANSAC on flow is accurate
+    assert evaluation["pair_tdir_err_deg_median"] < 20.0
 
 
 def test_chain_graph_beats_sequential_with_known_noise(tiny_scene):
     """run_flow_chain with an estimator = reference relative poses + independent noise: the graph drifts less."""
     scene = load_scene("synthetic-forward", options={"n_views": 16, "seed": 3, "width": 32, "height": 24,
                                                      "supersample": 1, "n_points": 0})
+    inputs, _ = scene.split()
     ratios = []
     for seed in range(6):
         rng = np.random.default_rng(seed)
@@ -146,9 +166,9 @@ def test_chain_graph_beats_sequential_with_known_noise(tiny_scene):
 
         ate = {}
         for chain in ("sequential", "graph"):
-            cfg = {**CHAIN_DEFAULTS, "chain": chain, "window": 4, "flow_epe": False, "flow_max_side": 32,
-                   "min_support": 0.0}  # the flows of this 32x24 scene are not what is tested
-            res = run_flow_chain(scene, Recorder(None, method="t"), cfg, estimate, StageTimer())
+            options = _chain_options(chain=chain, window=4, flow_epe=False, flow_max_side=32,
+                                     min_support=0.0)  # the flows of this 32x24 scene are not what is tested
+            res = run_flow_chain(inputs, NullRecorder("t"), NullProbe(), options, estimate, StageTimer())
             ate[chain] = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rmse"]
         ratios.append(ate["graph"] / ate["sequential"])
     assert np.mean(ratios) < 0.6, ratios
@@ -202,6 +222,7 @@ def test_loop_edges_shrink_the_drift_of_a_closed_orbit():
     alone (mean ratio over 6 noise draws)."""
     scene = load_scene("synthetic-orbit", options={"n_views": 16, "seed": 3, "width": 48, "height": 36,
                                                    "supersample": 1, "n_points": 0})
+    inputs, _ = scene.split()
     ratios = []
     for draw in range(6):
         seen: list[set] = []
@@ -218,9 +239,9 @@ def test_loop_edges_shrink_the_drift_of_a_closed_orbit():
                                          ref[:3, 3] + rng.normal(0, 0.05 * np.linalg.norm(ref[:3, 3]), 3)))
                 return PairEstimate(np.stack(rel), np.ones(len(pairs)))
 
-            cfg = {**CHAIN_DEFAULTS, "chain": "graph", "window": 2, "loops": loops, "flow_epe": False,
-                   "flow_max_side": 48, "min_support": 0.0}  # the estimator is not the flow's: no support check
-            res = run_flow_chain(scene, Recorder(None, method="t"), cfg, estimate, StageTimer())
+            options = _chain_options(chain="graph", window=2, loops=loops, flow_epe=False, flow_max_side=48,
+                                     min_support=0.0)  # the estimator is not the flow's: no support check
+            res = run_flow_chain(inputs, NullRecorder("t"), NullProbe(), options, estimate, StageTimer())
             ate[loops] = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rmse"]
             n_window = len(window_edges(16, 2))
             assert res.stats["n_loop_candidates"] == len(seen[-1]) - n_window
@@ -228,3 +249,65 @@ def test_loop_edges_shrink_the_drift_of_a_closed_orbit():
         ratios.append(ate[2] / ate[0])
     print("ATE with loops / without, per draw:", np.round(ratios, 3).tolist())
     assert np.mean(ratios) < 0.85, ratios  # measured mean 0.73 (without loop edges it is 1 by construction)
+
+
+def test_flow_methods_declare_their_reference_needs():
+    """Default presets read no reference; anchor=reference declares the first pose, scale=first_pair the baseline;
+    string options outside their choices are refused before anything runs."""
+    from harness.core.errors import HarnessError
+    from methods.flow.essential import FlowEssential
+    from methods.transnet.method import TransNet
+
+    for cls in (TransNet, FlowEssential):
+        for preset in cls.presets:
+            assert cls.reference_needs(cls.resolve(preset)) == frozenset(), (cls.name, preset)
+        assert cls.reference_needs(cls.resolve("default", {"anchor": "reference"})) == {"first_pose"}
+        with pytest.raises(HarnessError, match="chain"):
+            cls.resolve("default", {"chain": "loop"})
+    assert TransNet.reference_needs(TransNet.resolve("default", {"scale": "first_pair"})) == {"baseline"}
+    with pytest.raises(HarnessError, match="scale"):
+        TransNet.resolve("default", {"scale": "metric"})
+    with pytest.raises(HarnessError, match="robust"):
+        FlowEssential.resolve("default", {"robust": "lmeds"})
+
+
+def test_transnet_reads_only_the_declared_reference(tiny_scene):
+    """anchor=reference without the declaration raises before any flow is computed; scale=first_pair, declared,
+    gives the first step the reference baseline."""
+    from harness.core.scene import ReferenceNotDeclared
+    from methods.transnet.method import DEFAULT_CHECKPOINT, TransNet
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("no shipped default checkpoint")
+    inputs, _ = tiny_scene.split()  # nothing declared
+    with pytest.raises(ReferenceNotDeclared):
+        TransNet.create(anchor="reference", flow_max_side=96).run(inputs, NullRecorder("transnet"), NullProbe())
+    result = run_on_scene(TransNet.create(scale="first_pair", flow_max_side=96), tiny_scene)
+    ref = tiny_scene.world_from_cam
+    step = np.linalg.norm(result.world_from_cam[1, :3, 3] - result.world_from_cam[0, :3, 3])
+    assert step == pytest.approx(np.linalg.norm(ref[1, :3, 3] - ref[0, :3, 3]), rel=1e-9)
+
+
+def test_transnet_graph_edges_are_checked_by_the_injected_check(tiny_scene):
+    """transnet's graph edge check is the two-view epipolar support (an EpipolarSupportCheck it hands the chain);
+    whatever check the method holds is the one the chain calls, on every pair, and its verdict drops pairs."""
+    from methods.flow.twoview import EpipolarSupportCheck
+    from methods.transnet.method import DEFAULT_CHECKPOINT, TransNet
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("no shipped default checkpoint")
+    assert isinstance(TransNet.edge_check, EpipolarSupportCheck)
+    calls = []
+
+    def reject_all(pairs, flows, K, estimate):
+        calls.append(list(pairs))
+        assert len(flows) == len(pairs) and len(estimate.i_from_j) == len(pairs)
+        return np.zeros(len(pairs))
+
+    method = TransNet.create("test", window=2, loops=0, flow_max_side=96)
+    method.edge_check = reject_all
+    result = run_on_scene(method, tiny_scene)
+    assert calls == [[tuple(p) for p in window_edges(5, 2).tolist()]]
+    n_non_consecutive = sum(j - i > 1 for i, j in calls[0])
+    assert result.stats["n_pairs_dropped_support"] == n_non_consecutive > 0
+    assert result.registered.all()  # consecutive pairs are never dropped

@@ -1,8 +1,16 @@
-"""The pipeline shared by the flow-based relative-pose methods (transnet, flow-essential).
+"""The pipeline shared by the flow-based relative-pose methods (transnet, flow-essential): a chain or pose graph.
 
-pairs -> dense flow per pair (methods/flow.py) -> relative pose per pair (the method's estimator) -> absolute poses by
-sequential chaining or a windowed pose graph (methods/posegraph.py) -> MethodResult, with per-pair evaluation against
-the reference poses when the scene has them, flow EPE when it has depth, and recording of every pair.
+pairs -> dense flow per pair (methods.flow.dense) -> relative pose per pair (the estimator the method passes in) ->
+the graph's edge check (also passed in, see `EdgeCheck`) -> absolute poses by sequential chaining or a windowed pose
+graph (methods.flow.posegraph) -> MethodResult. Every pair's flow and estimate go to the run's probe (flow EPE,
+relative-pose errors, scored against a reference this module never sees), and to the recording.
+
+This module is generic: it knows no estimator and imports none (methods.flow.twoview, methods.flow.essential and
+methods.transnet sit beside or above it). What an estimator gives it:
+    estimate(pairs, flows) -> PairEstimate      the pairs' relative poses
+    edge_check(pairs, flows, K, estimate) -> (E,) support in [0, 1] per pair, for chain=graph (see ChainOptions
+                                                 min_support): e.g. methods.flow.twoview.EpipolarSupportCheck, or
+                                                 `support_from_estimate` when the estimator's own fit measured it.
 
 Conventions: a pair (i, j) with i < j carries `i_from_j` (4, 4), the pose of camera j in camera i's frame
 (`world_from_cam[j] = world_from_cam[i] @ i_from_j`). Its translation is in units of the median scene depth seen by
@@ -12,69 +20,80 @@ has a consistent, if approximate, scale; see `translation_unit` in the module do
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 from harness.core.errors import HarnessError
-from harness.core.geometry import invert_pose, rotation_angle, rotation_angle_between
+from harness.core.geometry import invert_pose, rotation_angle
 from harness.core.method import MethodResult, StageTimer
-from harness.core.metrics import translation_direction_error_deg
-from methods.flow.dense import FLOW_DEFAULTS, dense_flow, endpoint_error, flow_config, gray_image
+from harness.core.options import option
+from harness.core.scene import Inputs
+from methods.flow.dense import FlowOptions, dense_flow, gray_image
 from methods.flow.posegraph import chain_poses, pose_graph, window_edges
+from methods.flow.visual import log_flow, log_pair
 
-CHAIN_DEFAULTS: dict = {
-    "chain": "sequential",  # "sequential": the seed's chaining from one pose; "graph": windowed pose graph
-    "window": 4,  # graph: every pair (i, j) with 0 < j - i <= window is an edge
-    # graph: a non-consecutive pair is dropped when fewer than this fraction of its flow correspondences lie within
-    # 4 px of the epipolar lines of the best rigid motion (an essential-matrix RANSAC fit, methods.flow.essential):
-    # the flow itself failed there (periodic texture, displacement too large for DIS), whatever the estimator says.
-    # Consecutive pairs are always kept, so the graph stays connected like the chain. 0: keep every pair.
-    "min_support": 0.8,
-    # graph: loop-closure candidates beyond the window. Every image is compared with all others on a small
-    # thumbnail (zero-mean normalised cross-correlation, `loop_candidates`); its `loops` most similar images more
-    # than `window` apart that look at least as alike as the scene's typical consecutive pair are flowed and
-    # estimated like any edge, and kept only if they pass the same `min_support` check. Closes orbits (the last
-    # view meets the first), which no window reaches. 0: no loop candidates.
-    "loops": 2,
-    # graph: how the centres are solved once the rotations are averaged. "vectors": c_j - c_i = R_i t_ij as given
-    # (lengths trusted as much as directions); "directions": directions trusted, lengths only a weak prior of
-    # weight `length_prior` (methods.flow.posegraph.solve_translations_directions), for estimators whose directions are
+
+@dataclass(frozen=True)
+class ChainOptions(FlowOptions):
+    """Options of the chain / pose graph, shared by the flow methods (their Options subclass this)."""
+
+    chain: str = option("sequential", "sequential: the seed's chaining from one pose; graph: windowed pose graph",
+                        choices=("sequential", "graph"))
+    window: int = option(4, "graph: every pair (i, j) with 0 < j - i <= window is an edge", minimum=1)
+    # A non-consecutive pair is dropped when its edge check (passed in by the estimator, see the module docstring)
+    # gives it a support below this: with the two-view epipolar support, the fraction of its flow correspondences
+    # within 4 px of the epipolar lines of the best rigid motion, low where the flow itself failed (periodic
+    # texture, displacement too large for DIS) whatever the estimator says. Consecutive pairs are always kept, so
+    # the graph stays connected like the chain.
+    min_support: float = option(0.8, "graph: drop a non-consecutive pair whose edge-check support is below this "
+                                "(0: keep every pair)", minimum=0.0, maximum=1.0)
+    # Every image is compared with all others on a small thumbnail (zero-mean normalised cross-correlation,
+    # `loop_candidates`); its `loops` most similar images more than `window` apart that look at least as alike as
+    # the scene's typical consecutive pair are flowed and estimated like any edge, and kept only if they pass the
+    # same edge check. Closes orbits (the last view meets the first), which no window reaches.
+    loops: int = option(2, "graph: loop-closure candidates per image beyond the window (0: none)", minimum=0)
+    # "directions" (methods.flow.posegraph.solve_translations_directions) is for estimators whose directions are
     # much better than their lengths (flow-essential: ~1 degree vs ~10 % from the median-depth unit).
-    "translations": "vectors",
-    "length_prior": 0.02,
-    "anchor": "reference",  # first camera's pose: "reference" (the scene's first reference pose) or "identity"
-    "flow_epe": True,  # measure flow end-point error against ground-truth flow where the scene has depth
-    **FLOW_DEFAULTS,
-}
+    translations: str = option("vectors", "graph: how the centres are solved once the rotations are averaged: "
+                               "vectors (c_j - c_i = R_i t_ij as given) or directions (lengths only a weak prior)",
+                               choices=("vectors", "directions"))
+    length_prior: float = option(0.02, "graph, translations=directions: weight of the length prior", minimum=0.0)
+    anchor: str = option("identity", "first camera's pose: identity, or reference (the scene's first reference "
+                         "pose, the seed's one known pose; reads the reference)", choices=("identity", "reference"))
+    flow_epe: bool = option(True, "hand every pair's flow to the run's probe, which scores its end-point error "
+                            "where the scene has depth (evaluation, timed apart from the method)")
+
+
+def chain_reference_needs(options: ChainOptions) -> frozenset[str]:
+    """The reference the chain reads with these options: the first pose for anchor=reference, else none."""
+    return frozenset({"first_pose"}) if options.anchor == "reference" else frozenset()
 
 
 @dataclass
 class PairEstimate:
-    """Relative poses for E pairs: i_from_j (E, 4, 4) (NaN rows: failed), weights (E,) for the graph, extras."""
+    """Relative poses for E pairs: i_from_j (E, 4, 4) (NaN rows: failed), weights (E,) for the graph, extras.
+
+    support: (E,) the epipolar support each pair's flow had in the estimator's own two-view fit, where its fit
+    measures one (flow-essential); read only by the edge check `support_from_estimate`.
+    """
 
     i_from_j: np.ndarray
     weights: np.ndarray
     stats: dict = field(default_factory=dict)
-    support: np.ndarray | None = None  # (E,) epipolar support of each pair's flow, if the estimator computed it
+    support: np.ndarray | None = None
 
 
-def check_chain_config(config: dict) -> None:
-    if config["chain"] not in ("sequential", "graph"):
-        raise HarnessError(f"chain: '{config['chain']}' is not one of sequential, graph")
-    if config["anchor"] not in ("reference", "identity"):
-        raise HarnessError(f"anchor: '{config['anchor']}' is not one of reference, identity")
-    if int(config["window"]) < 1:
-        raise HarnessError(f"window: {config['window']} must be >= 1")
-    if config["translations"] not in ("vectors", "directions"):
-        raise HarnessError(f"translations: '{config['translations']}' is not one of vectors, directions")
-    if int(config["loops"]) < 0:
-        raise HarnessError(f"loops: {config['loops']} must be >= 0")
-    try:
-        flow_config(config)
-    except ValueError as exc:
-        raise HarnessError(str(exc)) from None
+# The graph's edge check: (pairs E (i, j), flows E (H, W, 2), K (N, 3, 3), the estimate) -> (E,) support in [0, 1].
+EdgeCheck = Callable[[list[tuple[int, int]], list[np.ndarray], np.ndarray, PairEstimate], np.ndarray]
+
+
+def support_from_estimate(pairs, flows, K: np.ndarray, estimate: PairEstimate) -> np.ndarray:
+    """Edge check for an estimator whose own two-view fit already measured each pair's support (PairEstimate.support)."""
+    if estimate.support is None:
+        raise ValueError("support_from_estimate: the estimator gave no support")
+    return np.asarray(estimate.support, dtype=np.float64)
 
 
 def pairs_for(n: int, chain: str, window: int) -> np.ndarray:
@@ -119,149 +138,100 @@ def loop_candidates(similarity: np.ndarray, window: int, per_image: int) -> np.n
     return np.array(sorted(out), dtype=int).reshape(-1, 2)
 
 
-def flow_support(pairs, flows, K: np.ndarray) -> np.ndarray:
-    """(E,) epipolar support of each pair's flow (see CHAIN_DEFAULTS["min_support"]); 0 where no fit exists."""
-    from methods.flow.essential import relative_pose_from_flow
-
-    return np.array([relative_pose_from_flow(f, K[i], K[j], scale="unit")[3] for (i, j), f in zip(pairs, flows)])
-
-
-def _ground_truth_flow(scene, i: int, j: int):
-    if scene.depth is None or scene.world_from_cam is None:
-        return None
-    from datasets.synthetic import gt_flow
-
-    return gt_flow(scene, i, j)
-
-
 def run_flow_chain(
-    scene,
+    inputs: Inputs,
     recorder,
-    config: dict,
+    probe,
+    options: ChainOptions,
     estimate: Callable[[list[tuple[int, int]], list[np.ndarray]], PairEstimate],
     timer: StageTimer,
+    edge_check: EdgeCheck | None = None,
 ) -> MethodResult:
-    """Run the pipeline on `scene` with `estimate(pairs, flows) -> PairEstimate` (flows (H_i, W_i, 2) per pair)."""
-    check_chain_config(config)
-    n = scene.n_images
-    if n < 2:
-        return MethodResult(np.eye(4)[None].repeat(n, 0), np.ones(n, bool), time_s=timer.times)
+    """Run the pipeline on `inputs` with `estimate(pairs, flows) -> PairEstimate` (flows (H_i, W_i, 2) per pair).
+
+    edge_check: the graph's support check (see the module docstring); required for chain=graph with
+    min_support > 0, unused otherwise. recorder: a RecorderLike; probe: a ProbeLike (each pair's flow if
+    `flow_epe`, and each estimated relative pose, dropped ones included). Reads the reference only for
+    anchor=reference (`chain_reference_needs`).
+    """
+    n = inputs.n_images
     for i in range(1, n):
-        if scene.images[i].shape != scene.images[0].shape:
-            raise HarnessError(f"{scene.name}: images differ in size; flow methods need one image size")
-    pairs = pairs_for(n, config["chain"], int(config["window"]))
+        if inputs.images[i].shape != inputs.images[0].shape:
+            raise HarnessError(f"{inputs.name}: images differ in size; flow methods need one image size")
+    check_edges = options.chain == "graph" and options.min_support > 0
+    if check_edges and edge_check is None:
+        raise ValueError("run_flow_chain: chain=graph with min_support > 0 needs the estimator's edge_check")
+    anchor_pose = inputs.reference.first_pose() if options.anchor == "reference" else np.eye(4)
+    pairs = pairs_for(n, options.chain, options.window)
     n_window_pairs = len(pairs)
-    if config["chain"] == "graph" and int(config["loops"]) > 0:
-        loops = loop_candidates(thumbnail_similarity(scene.images), int(config["window"]), int(config["loops"]))
+    if options.chain == "graph" and options.loops > 0:
+        loops = loop_candidates(thumbnail_similarity(inputs.images), options.window, options.loops)
         pairs = np.concatenate([pairs, loops]) if len(loops) else pairs
     is_loop = np.arange(len(pairs)) >= n_window_pairs
-    has_ref = scene.world_from_cam is not None
+    pair_list = [(int(i), int(j)) for i, j in pairs]
 
-    flows, epe = [], []
     with timer("flow"):
-        for i, j in pairs:
-            flows.append(dense_flow(scene.images[i], scene.images[j], config))
-    if config["flow_epe"]:
-        with timer("flow_epe"):
-            for (i, j), flow in zip(pairs, flows):
-                gt = _ground_truth_flow(scene, int(i), int(j))
-                if gt is not None:
-                    epe.append(endpoint_error(flow, gt[0], gt[1]))
+        flows = [dense_flow(inputs.images[i], inputs.images[j], options) for i, j in pair_list]
     with timer("pose"):
-        est = estimate([(int(i), int(j)) for i, j in pairs], flows)
+        est = estimate(pair_list, flows)
 
-    anchor_pose = scene.world_from_cam[0] if (has_ref and config["anchor"] == "reference") else np.eye(4)
     rel = est.i_from_j.copy()
     n_dropped = 0
-    if config["chain"] == "graph" and float(config["min_support"]) > 0:
+    if check_edges:
         with timer("edge_check"):
-            support = est.support if est.support is not None else flow_support(pairs, flows, scene.K)
-        drop = (pairs[:, 1] - pairs[:, 0] > 1) & ~(support >= float(config["min_support"]))
+            support = np.asarray(edge_check(pair_list, flows, inputs.K, est), dtype=np.float64)
+        drop = (pairs[:, 1] - pairs[:, 0] > 1) & ~(support >= options.min_support)
         rel[drop] = np.nan
         n_dropped = int(drop.sum())
     ok = np.isfinite(rel).reshape(len(rel), -1).all(1)
     with timer("chain"):
-        if config["chain"] == "sequential":
+        if options.chain == "sequential":
             # a failed pair keeps the chain going with the identity step (a counted failure, not a break)
             steps = np.where(ok[:, None, None], rel, np.eye(4))
             world_from_cam = chain_poses(anchor_pose, steps)
             registered = np.ones(n, bool)
         else:
-            prior = float(config["length_prior"]) if config["translations"] == "directions" else None
+            prior = options.length_prior if options.translations == "directions" else None
             world_from_cam, registered = pose_graph(n, pairs[ok], rel[ok], est.weights[ok], anchor=0,
                                                     anchor_world_from_cam=anchor_pose, length_prior_weight=prior)
 
     stats: dict = {"n_pairs": int(len(pairs)), "n_pairs_failed": int((~ok).sum()),
                    "n_pairs_dropped_support": n_dropped, "n_loop_candidates": int(is_loop.sum()),
                    "n_loop_edges": int((is_loop & ok).sum()), **est.stats}
-    if epe:
-        stats["flow_epe_mean_px"] = float(np.mean([e["epe_mean"] for e in epe]))
-        stats["flow_epe_median_px"] = float(np.median([e["epe_median"] for e in epe]))
-        stats["flow_outlier_3px"] = float(np.mean([e["outlier_3px"] for e in epe]))
-    rot_err = tdir_err = None
-    if has_ref:
-        ref_rel = np.stack([invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] for i, j in pairs])
-        rot_err = np.full(len(pairs), np.nan)
-        tdir_err = np.full(len(pairs), np.nan)
-        # per-pair errors of what the estimator gave (also on pairs the support check dropped from the graph)
-        raw = est.i_from_j
-        ok_raw = np.isfinite(raw).reshape(len(raw), -1).all(1)
-        rot_err[ok_raw] = np.degrees(rotation_angle_between(raw[ok_raw, :3, :3], ref_rel[ok_raw, :3, :3]))
-        tdir_err[ok_raw] = translation_direction_error_deg(raw[ok_raw, :3, 3], ref_rel[ok_raw, :3, 3])
-        consecutive = pairs[:, 1] == pairs[:, 0] + 1
-        if (is_loop & ok).any():
-            # the loop edges the graph used: a wrong closure shows up here as a large error
-            stats["loop_rot_err_deg_max"] = float(np.nanmax(rot_err[is_loop & ok]))
-        for tag, sel in (("", ok_raw), ("_consecutive", ok_raw & consecutive)):
-            if sel.any():
-                stats[f"pair_rot_err_deg_mean{tag}"] = float(np.nanmean(rot_err[sel]))
-                stats[f"pair_rot_err_deg_median{tag}"] = float(np.nanmedian(rot_err[sel]))
-                stats[f"pair_tdir_err_deg_mean{tag}"] = float(np.nanmean(tdir_err[sel]))
-                stats[f"pair_tdir_err_deg_median{tag}"] = float(np.nanmedian(tdir_err[sel]))
-        stats["pair_ref_rot_deg_mean"] = float(np.degrees(rotation_angle(ref_rel[:, :3, :3])).mean())
-
-    _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, rot_err, tdir_err, epe)
+    _record(recorder, probe, inputs, options, pair_list, flows, est.i_from_j, rel, ok, world_from_cam, registered)
     return MethodResult(world_from_cam, registered, stats=stats, time_s=timer.times)
 
 
-def _record(recorder, scene, pairs, flows, rel, ok, world_from_cam, registered, rot_err, tdir_err, epe) -> None:
-    """Each pair's flow and relative poses at frame j; the chained trajectory growing along `frame`."""
-    n = scene.n_images
-    sizes = [scene.image_size(k) for k in range(n)]
-    has_ref = scene.world_from_cam is not None
+def _record(recorder, probe, inputs: Inputs, options: ChainOptions, pairs, flows, estimated, rel, ok,
+            world_from_cam, registered) -> None:
+    """Each pair at frame j: its flow, its estimate (to the probe, as the estimator gave it, dropped pairs included)
+    and, for consecutive pairs, the relative pose the chain used (pair/ view); the trajectory growing along `frame`."""
+    n = inputs.n_images
+    sizes = inputs.sizes()
     by_frame: dict[int, list[int]] = {}
     for e, (_, j) in enumerate(pairs):
-        by_frame.setdefault(int(j), []).append(e)
+        by_frame.setdefault(j, []).append(e)
     for k in range(n):
         recorder.set_frame(k)
         for e in by_frame.get(k, []):
-            i, j = int(pairs[e][0]), int(pairs[e][1])
-            recorder.log_flow(i, j, flows[e], image=scene.images[i])
-            ref = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j] if has_ref else None
+            i, j = pairs[e]
+            log_flow(recorder, i, j, flows[e], image=inputs.images[i])
+            if options.flow_epe:
+                probe.flow(i, j, flows[e])
+            probe.relative_pose(i, j, estimated[e])
             msg = f"pair {i}->{j}: "
             if ok[e]:
-                pred = rel[e]
-                msg += (f"pred rot {np.degrees(rotation_angle(pred[:3, :3])):.2f} deg, "
-                        f"t_ij {np.array2string(pred[:3, 3], precision=3)}")
+                pred_rot_deg = float(np.degrees(rotation_angle(rel[e][:3, :3])))
+                msg += f"pred rot {pred_rot_deg:.2f} deg, t_ij {np.array2string(rel[e][:3, 3], precision=3)}"
                 if j == i + 1:
-                    recorder.log_scalar("pair/pred_rot_deg", float(np.degrees(rotation_angle(pred[:3, :3]))))
+                    recorder.log_scalar("pair/pred_rot_deg", pred_rot_deg)
             else:
-                msg += "failed"
-            if has_ref:
-                msg += (f"; ref rot {np.degrees(rotation_angle(ref[:3, :3])):.2f} deg, "
-                        f"t_ij {np.array2string(ref[:3, 3], precision=3)}")
-                if j == i + 1:
-                    recorder.log_scalar("pair/ref_rot_deg", float(np.degrees(rotation_angle(ref[:3, :3]))))
-                    if ok[e]:
-                        recorder.log_scalar("pair/rot_err_deg", float(rot_err[e]))
-                        recorder.log_scalar("pair/tdir_err_deg", float(tdir_err[e]))
+                msg += "failed" if not np.isfinite(estimated[e]).all() else "dropped by the edge check"
             if j == i + 1:
-                recorder.log_relative_pose(i, j, rel[e] if ok[e] else None, ref, scene.K[i], scene.K[j], sizes[j])
+                log_pair(recorder, i, j, rel[e] if ok[e] else None, inputs.K[i], inputs.K[j], sizes[j])
             recorder.log_text(msg)
         upto = registered & (np.arange(n) <= k)
-        recorder.log_cameras(world_from_cam, scene.K, sizes, upto)
-    if epe:
-        recorder.log_text("flow EPE (mean over pairs) %.3f px" % float(np.mean([x["epe_mean"] for x in epe])))
+        recorder.log_cameras(world_from_cam, inputs.K, sizes, upto)
 
 
 def _pair_depths(flow: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, i_from_j: np.ndarray, grid_step: int,

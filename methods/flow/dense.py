@@ -7,21 +7,34 @@ at integer coordinates (the harness convention).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
-FLOW_DEFAULTS: dict = {
-    "flow_algorithm": "dis",  # "dis" (DIS + variational refinement) or "farneback"
-    "flow_max_side": 320,  # images are downscaled so that max(W, H) <= this before the flow (0: full size)
-    "flow_dis_preset": "medium",  # "ultrafast" | "fast" | "medium"
-    "flow_variational_iters": 5,  # DIS variational refinement iterations (0: off)
-}
+from harness.core.options import Options, option
 
 _DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
     "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
+
+
+@dataclass(frozen=True)
+class FlowOptions(Options):
+    """The dense-flow options (a base of the flow methods' options; `dense_flow` reads these keys)."""
+
+    flow_algorithm: str = option("dis", "dense flow: DIS with variational refinement, or Farneback",
+                                 choices=("dis", "farneback"))
+    flow_max_side: int = option(320, "images are downscaled so that max(W, H) <= this before the flow (0: full size)",
+                                minimum=0)
+    flow_dis_preset: str = option("medium", "DIS preset", choices=tuple(_DIS_PRESETS))
+    flow_variational_iters: int = option(5, "DIS variational refinement iterations (0: off)", minimum=0)
+
+
+# the same defaults as a plain dict, for dict-configured code (the transnet trainer's config)
+FLOW_DEFAULTS: dict = FlowOptions().to_dict()
 
 
 def gray_image(image: np.ndarray) -> np.ndarray:
@@ -31,8 +44,11 @@ def gray_image(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
 
 
-def flow_config(config: dict | None = None) -> dict:
-    """The flow keys of `config` (missing ones from FLOW_DEFAULTS), checked. Raises ValueError on bad values."""
+def flow_config(config=None) -> dict:
+    """The flow keys of `config` (a dict or an Options with those keys; missing ones from FLOW_DEFAULTS), checked.
+
+    Raises ValueError on bad values (dict configs are not checked anywhere else).
+    """
     cfg = {k: (config or {}).get(k, v) for k, v in FLOW_DEFAULTS.items()}
     if cfg["flow_algorithm"] not in ("dis", "farneback"):
         raise ValueError(f"flow_algorithm: '{cfg['flow_algorithm']}' is not one of dis, farneback")
@@ -43,11 +59,11 @@ def flow_config(config: dict | None = None) -> dict:
     return cfg
 
 
-def dense_flow(image_a: np.ndarray, image_b: np.ndarray, config: dict | None = None) -> np.ndarray:
+def dense_flow(image_a: np.ndarray, image_b: np.ndarray, config=None) -> np.ndarray:
     """Dense flow from image a to image b, (H, W, 2) float32 at the resolution of image a (see module docstring).
 
     image_a, image_b: uint8 (H, W, 3) RGB or (H, W) gray of the same size.
-    config: keys of FLOW_DEFAULTS (others ignored). With `flow_max_side` > 0 the flow is computed on images
+    config: a dict or Options with the keys of FLOW_DEFAULTS (others ignored; missing ones take the defaults). With `flow_max_side` > 0 the flow is computed on images
     downscaled so their longer side is at most that, then resized back and its vectors scaled, which trades a
     little accuracy for speed (the network works at a much lower resolution anyway).
     Deterministic: DIS and Farneback have no random state.

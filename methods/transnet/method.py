@@ -1,31 +1,45 @@
-"""`transnet` method: TransformationNet relative poses from dense flow, chained from one known pose or by pose graph.
+"""`transnet` method: TransformationNet relative poses from dense flow, chained or by pose graph.
 
 Per pair (i, j) (consecutive ones for chain=sequential, all within `window` for chain=graph): flow i -> j at the flow
-resolution (methods/flow.py), resized to the network's working resolution, divided by the focal length; the network
+resolution (methods.flow.dense), resized to the network's working resolution, divided by the focal length; the network
 gives i_from_j with a translation in units of t_scale x the median scene depth of camera i.
 
 Scale (`scale`), honestly: flow alone cannot tell metric scale.
   "net" (default): the network's translation magnitude (median-depth units, learned on synthetic scenes) is used as
          is; the chain's scale is then consistent only as far as the median depth stays similar along the sequence.
-  "first_pair": one global factor so that the first consecutive step has the length of the reference one (needs
-         the reference poses of images 0 and 1, i.e. two known poses, not one).
+  "first_pair": one global factor so that the first consecutive step has the length of the reference one (reads
+         the reference baseline between images 0 and 1, i.e. two known poses, not one; declared as "baseline").
   "unit": every relative translation is scaled to length 1 (what a direction-only model gives).
   "chain": the network's rotation and translation direction, with lengths from triangulating the flow and linking
          the views' depths (methods.flow.chain.depth_consistent_scale), as flow-essential does.
-The first camera is anchored at its reference pose (`anchor=reference`, the seed's "one known pose") or the identity.
+The first camera is anchored at the identity (default) or at its reference pose (`anchor=reference`, the seed's
+"one known pose"; declared as "first_pose"); the metrics align with Sim(3), so the anchor does not change them.
+
+Graph edges (chain=graph) are checked by the two-view epipolar support on the flow
+(methods.flow.twoview.EpipolarSupportCheck): each non-consecutive pair's flow gets its own essential-matrix RANSAC
+fit, and the pair is dropped when fewer than `min_support` of its correspondences lie near that fit's epipolar
+lines. The network's pose is not what is checked: the check catches flows that failed (periodic texture, motion too
+large for DIS), which the network cannot see, and it is what keeps transnet's graph good (methods/transnet/README.md).
 """
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from harness.core.errors import HarnessError
 from harness.core.geometry import make_pose, project_rotation
-from harness.core.method import MethodResult, StageTimer
+from harness.core.method import Method, MethodResult, StageTimer
+from harness.core.options import option
+from harness.core.probe import NullProbe
+from harness.core.recorder import NullRecorder
+from methods.flow.chain import (ChainOptions, PairEstimate, chain_reference_needs, depth_consistent_scale,
+                                run_flow_chain)
 from methods.flow.dense import resize_flow
-from methods.flow.chain import CHAIN_DEFAULTS, PairEstimate, depth_consistent_scale, run_flow_chain
+from methods.flow.twoview import EpipolarSupportCheck
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "default.pt"
 
@@ -59,79 +73,88 @@ def predict_relative_poses(model, t_scale: float, flows: list[np.ndarray], Ks: l
     return np.concatenate(out_poses) if out_poses else np.zeros((0, 4, 4))
 
 
-class TransNet:
+@dataclass(frozen=True)
+class TransNetOptions(ChainOptions):
+    """transnet's options: the chain's, and the network's."""
+
+    checkpoint: str = option("", "path to a transnet.pt from `harness train transnet`; empty: the shipped default.pt")
+    scale: str = option("net", "translation lengths: net, first_pair (reads the reference baseline), unit or chain "
+                        "(see the module docstring)", choices=("net", "first_pair", "unit", "chain"))
+    # the net is tiny, and on a loaded machine two OpenMP threads made it 40x slower (82 vs 1.9 ms per pair) than one
+    torch_threads: int = option(1, "torch CPU threads during inference, restored afterwards (0: leave torch's)",
+                                minimum=0)
+
+
+class TransNet(Method):
     name = "transnet"
     description = "TransformationNet (seed 000): relative poses from dense flow by a small ResNet; chained or pose graph"
+    Options = TransNetOptions
     presets = {
-        "default": {
-            **CHAIN_DEFAULTS,
-            "checkpoint": "",  # path to a transnet.pt from `harness train transnet`; "" = the shipped default.pt
-            "scale": "net",  # "net" | "first_pair" | "unit" | "chain" (see the module docstring)
-            # torch CPU threads during inference (restored afterwards): the net is tiny, and on a loaded machine
-            # two OpenMP threads made it 40x slower (82 vs 1.9 ms per pair) than one
-            "torch_threads": 1,
-        },
+        "default": {},
         "graph": {"chain": "graph"},
         "test": {"chain": "graph", "flow_max_side": 128, "flow_epe": False},  # reduced run for tests
     }
+    min_images = 2
+    # The graph's edge check: two-view epipolar support on each pair's flow (see the module docstring).
+    edge_check = EpipolarSupportCheck()
 
-    def __init__(self, config: dict, device: str, seed: int) -> None:
-        self.config = {**self.presets["default"], **config}
-        self.device = device
-        self.seed = seed
-        if self.config["scale"] not in ("net", "first_pair", "unit", "chain"):
-            raise HarnessError(f"scale: '{self.config['scale']}' is not one of net, first_pair, unit, chain")
-        path = Path(self.config["checkpoint"]) if self.config["checkpoint"] else DEFAULT_CHECKPOINT
+    def __init__(self, options: TransNetOptions, device: str = "cpu", seed: int = 0) -> None:
+        super().__init__(options, device, seed)
+        path = Path(options.checkpoint) if options.checkpoint else DEFAULT_CHECKPOINT
         if not path.is_file():
             raise HarnessError(f"{path}: transnet checkpoint not found (train one: harness train transnet)")
         self.checkpoint_path = path
 
-    def run(self, scene, recorder) -> MethodResult:
+    @classmethod
+    def reference_needs(cls, options: TransNetOptions) -> frozenset[str]:
+        needs = set(chain_reference_needs(options))
+        if options.scale == "first_pair":
+            needs.add("baseline")
+        return frozenset(needs)
+
+    def run(self, inputs, recorder=None, probe=None) -> MethodResult:
         import torch
 
         from methods.transnet.train import load_checkpoint
 
-        cfg = self.config
+        recorder = recorder or NullRecorder(self.name)
+        probe = probe or NullProbe()
+        opts = self.options
         timer = StageTimer()
         torch.manual_seed(self.seed)
         with timer("load_model"):
             model, ckpt = load_checkpoint(self.checkpoint_path, self.device)
             # one warm-up forward (allocator, kernel selection) so `net_ms_per_pair` measures the steady state
             h, w = int(model.config["work_h"]), int(model.config["work_w"])
-            predict_relative_poses(model, 1.0, [np.zeros((h, w, 2), np.float32)], [scene.K[0]], self.device)
+            predict_relative_poses(model, 1.0, [np.zeros((h, w, 2), np.float32)], [inputs.K[0]], self.device)
         t_scale = float(ckpt["train_config"]["t_scale"])
         direction_only = ckpt["train_config"].get("trans_loss") == "direction"
         per_pair = {}
 
         def estimate(pairs, flows) -> PairEstimate:
-            import time
-
             t0, c0 = time.perf_counter(), time.process_time()
-            rel = predict_relative_poses(model, t_scale, flows, [scene.K[i] for i, _ in pairs], self.device)
+            rel = predict_relative_poses(model, t_scale, flows, [inputs.K[i] for i, _ in pairs], self.device)
             per_pair["ms"] = 1000.0 * (time.perf_counter() - t0) / max(1, len(pairs))
             # CPU time of this process (all its threads): less inflated than wall time on a shared machine
             per_pair["cpu_ms"] = 1000.0 * (time.process_time() - c0) / max(1, len(pairs))
             t = rel[:, :3, 3]
             norms = np.linalg.norm(t, axis=1, keepdims=True)
-            scale_mode = "unit" if (direction_only and cfg["scale"] == "net") else cfg["scale"]
+            scale_mode = "unit" if (direction_only and opts.scale == "net") else opts.scale
             if scale_mode == "unit":
                 rel[:, :3, 3] = t / np.maximum(norms, 1e-12)
             elif scale_mode == "first_pair":
-                if scene.world_from_cam is None:
-                    raise HarnessError(f"{scene.name}: scale=first_pair needs reference poses of images 0 and 1")
                 first = next(e for e, (i, j) in enumerate(pairs) if (i, j) == (0, 1))
-                ref_len = np.linalg.norm(scene.world_from_cam[1, :3, 3] - scene.world_from_cam[0, :3, 3])
-                rel[:, :3, 3] *= ref_len / max(float(norms[first, 0]), 1e-12)
+                rel[:, :3, 3] *= inputs.reference.baseline() / max(float(norms[first, 0]), 1e-12)
             stats = {}
             if scale_mode == "chain":
-                rel, stats = depth_consistent_scale(pairs, flows, rel, scene.K)
+                rel, stats = depth_consistent_scale(pairs, flows, rel, inputs.K)
             return PairEstimate(rel, np.ones(len(pairs)), stats)
 
         threads_before = torch.get_num_threads()
-        if int(cfg["torch_threads"]) > 0 and self.device == "cpu":
-            torch.set_num_threads(int(cfg["torch_threads"]))
+        if opts.torch_threads > 0 and self.device == "cpu":
+            torch.set_num_threads(opts.torch_threads)
         try:
-            result = run_flow_chain(scene, recorder, cfg, estimate, timer)
+            result = run_flow_chain(inputs, recorder, probe, opts, estimate, timer, edge_check=self.edge_check)
         finally:
             torch.set_num_threads(threads_before)
         result.stats["net_ms_per_pair"] = per_pair.get("ms", float("nan"))
