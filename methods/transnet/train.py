@@ -20,6 +20,7 @@ little, so the presets weight rotation up.
 from __future__ import annotations
 
 import io
+import os
 import time
 from pathlib import Path
 
@@ -49,8 +50,8 @@ TRAIN_DEFAULTS: dict = {
     "max_gap": 3,  # pairs (i, j) with |i - j| <= max_gap, both directions
     "orbit_max_gap": 1,  # orbit views are ~9 degrees apart; DIS fails on most pairs further apart
     "max_flow_epe_px": 1.0,  # drop training pairs whose flow median EPE vs ground truth exceeds this (0: keep all)
-    "real_train": "",  # comma-separated real dataset names added to training (e.g. other LLFF scenes)
-    "real_val": "fern",  # comma-separated real dataset names for validation (skipped if not found)
+    "real_train": "",  # comma-separated real LLFF scenes added to training (names under the data root, or llff:PATH)
+    "real_val": "fern",  # comma-separated real LLFF scenes for validation (skipped if not found)
     "steps": 2000,
     "batch": 32,
     "lr": 2e-3,
@@ -148,17 +149,37 @@ def evaluate_pool(model, pool: PairPool, cfg: dict, device: str, batch: int = 25
             "tdir_err_deg_median": float(np.nanmedian(tdir)), "n_pairs": len(pool)}
 
 
-def _load_scene_fn():
-    from harness.app.registry import load_scene
+def load_training_scene(dataset: str, options: dict | None = None):
+    """A scene for training or validation, loaded by datasets directly (this module sits below harness.app).
 
-    return load_scene
+    dataset: "synthetic-<trajectory>" (datasets.synthetic, with `options` as its loader keywords), or a real LLFF
+    scene: "llff:PATH", or a name under <data root>/nerf_llff_data/ (data root: $HARNESS_DATA, else ./data, as the
+    harness's). Raises HarnessError when a real scene is not there.
+    """
+    from datasets import llff, synthetic
+    from harness.core.errors import HarnessError
+
+    options = dict(options or {})
+    if dataset.startswith("synthetic-"):
+        scene = synthetic.load(trajectory=dataset.removeprefix("synthetic-"), **options)
+    else:
+        fmt, sep, rest = dataset.partition(":")
+        if sep and fmt != "llff":
+            raise HarnessError(f"train transnet: real scene '{dataset}': only LLFF scenes are read "
+                               "(a name under the data root, or llff:PATH)")
+        path = Path(rest) if sep else Path(os.environ.get("HARNESS_DATA") or "data") / "nerf_llff_data" / dataset
+        if not path.is_dir():
+            raise HarnessError(f"train transnet: LLFF scene '{dataset}' not found: looked for {path}")
+        scene = llff.load(path, **options)
+    scene.name = dataset
+    return scene
 
 
 def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
     """Train TransformationNet; returns the checkpoint path (out_dir / "transnet.pt").
 
     config: TRAIN_PRESETS entry merged with user overrides (unknown keys are rejected by the caller).
-    recorder: harness.app.recording.Recorder (or one with path None); curves along `step`.
+    recorder: a RecorderLike (the CLI gives harness.app.recording.Recorder); curves along `step`.
     """
     import torch
 
@@ -175,7 +196,6 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
         torch.set_num_threads(int(cfg["threads"]))
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    load_scene = _load_scene_fn()
     work_wh = (int(cfg["work_w"]), int(cfg["work_h"]))
     t0 = time.perf_counter()
 
@@ -185,14 +205,15 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
     train_specs = scene_specs(cfg, "train") + _real_specs(cfg["real_train"])
     gaps = {"synthetic-orbit": int(cfg["orbit_max_gap"])}
     epe = float(cfg["max_flow_epe_px"])
-    pool = build_pool(train_specs, work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("train"), gaps, epe)
+    pool = build_pool(train_specs, work_wh, cfg, int(cfg["max_gap"]), load_training_scene, progress("train"), gaps,
+                      epe)
     # validation keeps every pair (no EPE filter): it measures what the method meets at run time
-    val_pool = build_pool(scene_specs(cfg, "val"), work_wh, cfg, int(cfg["max_gap"]), load_scene, progress("val"),
-                          gaps)
+    val_pool = build_pool(scene_specs(cfg, "val"), work_wh, cfg, int(cfg["max_gap"]), load_training_scene,
+                          progress("val"), gaps)
     real_val = []
     for spec in _real_specs(cfg["real_val"]):
         try:
-            real_val.append((spec["dataset"], build_pool([spec], work_wh, cfg, 1, load_scene)))
+            real_val.append((spec["dataset"], build_pool([spec], work_wh, cfg, 1, load_training_scene)))
         except HarnessError as exc:  # a real scene that is not there is skipped, and said so
             recorder.log_text(f"real_val {spec['dataset']} skipped: {exc}", level="WARN")
     t_data = time.perf_counter() - t0
@@ -242,7 +263,7 @@ def main(config: dict, out_dir: Path, device: str, seed: int, recorder) -> Path:
                               f"rot {val['rot_err_deg_median']:.2f} deg tdir {val['tdir_err_deg_median']:.1f} deg")
     t_train = time.perf_counter() - t1
 
-    from harness.app.runner import versions
+    from harness.core.versions import versions
 
     model = model.cpu().eval()
     provenance = {
