@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from harness.core.geometry import intrinsics_matrix, invert_pose, look_at, project
+from harness.core.method import run_on_scene
 from harness.core.metrics import evaluate_poses
 from harness.core.scene import PairMatches, Provenance, Scene
 from methods.sfm.method import SfM
@@ -47,7 +48,7 @@ def _matches_scene(n_views=6, noise=0.0, outlier_frac=0.0, seed=0, n_points=600,
 @pytest.mark.parametrize("preset", ["default", "seed"])
 def test_sfm_matches_noise_free_is_exact(preset):
     scene = _matches_scene()
-    res = SfM(SfM.presets[preset], "cpu", 0).run(scene, None)
+    res = run_on_scene(SfM.create(preset), scene)
     assert res.registered.all()
     m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
     assert m["ate_rel"] < 1e-6 and m["rot_err_deg"] < 1e-5
@@ -58,7 +59,7 @@ def test_sfm_matches_noise_free_is_exact(preset):
 def test_sfm_matches_noise_and_outliers(preset):
     scene = _matches_scene(noise=1.0, outlier_frac=0.3, seed=1)
     # 1 px noise per coordinate: the RANSAC threshold follows the noise (the default 1 px suits SIFT's ~0.3 px)
-    res = SfM({**SfM.presets[preset], "verify_threshold_px": 1.5}, "cpu", 0).run(scene, None)
+    res = run_on_scene(SfM.create(preset, verify_threshold_px=1.5), scene)
     assert res.registered.all()
     m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
     # 1 px noise, ~500 points per view at 6 units, baselines of 1-4 units: errors of order 1e-3 rel.
@@ -73,14 +74,14 @@ def test_sfm_matches_noise_and_outliers(preset):
 @pytest.mark.parametrize("preset", ["default", "seed"])
 def test_sfm_same_seed_same_numbers(preset):
     scene = _matches_scene(noise=0.5, outlier_frac=0.2, seed=2)
-    a = SfM(SfM.presets[preset], "cpu", 3).run(scene, None)
-    b = SfM(SfM.presets[preset], "cpu", 3).run(scene, None)
+    a = run_on_scene(SfM.create(preset, seed=3), scene)
+    b = run_on_scene(SfM.create(preset, seed=3), scene)
     assert np.array_equal(a.world_from_cam[a.registered], b.world_from_cam[b.registered])
 
 
 def test_sfm_unregistrable_view_is_reported_not_raised():
     scene = _matches_scene(n_views=5, isolated_view=True)
-    res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
+    res = run_on_scene(SfM.create("default"), scene)
     assert res.registered[:4].all() and not res.registered[4]
     assert np.isnan(res.world_from_cam[4]).all()
 
@@ -89,7 +90,7 @@ def test_sfm_synthetic_forward_reduced():
     from harness.app.registry import load_scene
 
     scene = load_scene("synthetic-forward", options={"n_views": 8, "width": 320, "height": 240})
-    res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
+    res = run_on_scene(SfM.create("default"), scene)
     assert res.registered.all()
     m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
     assert m["ate_rel"] < 0.02
@@ -116,7 +117,7 @@ def test_sfm_unityhall_registers_all_views():
 
     root = require_data("rbe549/unityhall").parent.parent
     scene = load_scene("unityhall", root)
-    res = SfM(SfM.presets["default"], "cpu", 0).run(scene, None)
+    res = run_on_scene(SfM.create("default"), scene)
     assert res.registered.all()
     assert res.stats["mean_reproj_error_px"] < 1.0
 
@@ -127,7 +128,7 @@ def test_sfm_recording_layout(tmp_path):
     scene = _matches_scene(n_views=4, noise=0.5, outlier_frac=0.2, seed=3, n_points=300)
     path = tmp_path / "sfm.rrd"
     with Recorder(path, method="sfm") as rec:
-        res = SfM({**SfM.presets["default"], "n_log_pairs": 2}, "cpu", 0).run(scene, rec)
+        res = run_on_scene(SfM.create("default", n_log_pairs=2), scene, rec)
     assert res.registered.all()
     rows = read_rrd_rows(path)
     names = set(rows)
@@ -163,3 +164,19 @@ def test_threaded_matching_and_verification_equal_sequential():
         assert v1[key].kind == v2[key].kind
         if v1[key].F is not None:
             np.testing.assert_array_equal(v1[key].F, v2[key].F)
+
+
+@pytest.mark.parametrize("key,value", [("ba_solver", "scipyy"), ("front_end", "surf"), ("verify", "ransac"),
+                                       ("init_pose", "eight_point"), ("pnp", "p4p"), ("ba_loss", "l2"),
+                                       ("ba_jacobian", "numeric")])
+def test_sfm_unknown_string_option_is_refused_before_running(key, value):
+    # an unknown ba_solver used to run scipy without a word; every string option now has its choices
+    from harness.core.errors import HarnessError
+
+    with pytest.raises(HarnessError, match=key):
+        SfM.create("default", **{key: value})
+
+
+@pytest.mark.parametrize("preset", list(SfM.presets))
+def test_sfm_reads_no_reference(preset):
+    assert SfM.reference_needs(SfM.resolve(preset)) == frozenset()

@@ -1,4 +1,4 @@
-"""Front ends: SIFT features + matching on raw images, or the given correspondences of a Scene
+"""Front ends: SIFT features + matching on raw images, or the given correspondences of the inputs
 (course matchingI.txt through datasets.matches), and two-view geometric verification of every pair.
 
 Both front ends produce the same `Correspondences`: per image a keypoint table (uv (K_i, 2) pixels,
@@ -134,13 +134,13 @@ def _workers(workers: int) -> int:
 # Given-correspondences front end
 
 
-def correspondences_from_scene_matches(scene) -> tuple[Correspondences, dict]:
-    """Scene.matches {(i, j): PairMatches} -> keypoint tables (identical uv in one image merged) and raw
-    index matches {(i, j): (idx_i, idx_j)}."""
-    n = scene.n_images
+def correspondences_from_given_matches(matches: dict, n_images: int) -> tuple[Correspondences, dict]:
+    """Given matches {(i, j): PairMatches} (Inputs.matches) of `n_images` images -> keypoint tables (identical uv
+    in one image merged) and raw index matches {(i, j): (idx_i, idx_j)}."""
+    n = n_images
     per_image: list[list[np.ndarray]] = [[] for _ in range(n)]
     per_color: list[list[np.ndarray]] = [[] for _ in range(n)]
-    for (i, j), m in scene.matches.items():
+    for (i, j), m in matches.items():
         per_image[i].append(m.uv_i)
         per_image[j].append(m.uv_j)
         per_color[i].append(m.colors)
@@ -161,7 +161,7 @@ def correspondences_from_scene_matches(scene) -> tuple[Correspondences, dict]:
             lookup.append(np.zeros(0, np.int64))
     raw = {}
     offset = [0] * n
-    for (i, j), m in scene.matches.items():
+    for (i, j), m in matches.items():
         k = len(m.uv_i)
         a = lookup[i][offset[i]: offset[i] + k]
         b = lookup[j][offset[j]: offset[j] + k]

@@ -15,6 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from harness.core.geometry import invert_pose
+from harness.core.recorder import NullRecorder
 from methods.sfm.bundle import bundle_adjust, bundle_adjust_schur
 from methods.sfm.epipolar import disambiguate_pose, essential_from_fundamental
 from methods.sfm.errors import DegenerateError
@@ -85,15 +86,20 @@ class Reconstruction:
 
 
 class IncrementalMapper:
-    """Runs the reconstruction; `cfg` is the method config (see methods.sfm.method.SfM.presets)."""
+    """Runs the reconstruction.
 
-    def __init__(self, corr: Correspondences, K: np.ndarray, cfg: dict, rng: np.random.Generator, recorder=None,
+    cfg: the method's options (methods.sfm.method.SfMOptions, or a dict with the same keys), read as cfg["key"].
+    recorder: a harness.core.recorder.RecorderLike (None: log nothing); images: the N RGB images (frustum sizes
+    in the recording); log: where progress messages go.
+    """
+
+    def __init__(self, corr: Correspondences, K: np.ndarray, cfg, rng: np.random.Generator, recorder=None,
                  images=None, log=print):
         self.corr = corr
         self.K = np.asarray(K, np.float64)
         self.cfg = cfg
         self.rng = rng
-        self.rec = recorder
+        self.rec = recorder if recorder is not None else NullRecorder("sfm")
         self.images = images
         self.log = log
         self.tracks = build_tracks(corr)
@@ -160,7 +166,7 @@ class IncrementalMapper:
         if nonlinear:
             X_lin = X.copy()
             X = self._refine_points_nonlinear(X, sel, grp, img)
-            if self.rec is not None and log_name:
+            if self.rec.enabled and log_name:
                 okl = np.all(np.isfinite(X_lin), 1)
                 self.rec.log_points(X_lin[okl], None, name=f"{log_name}_linear")
                 self.rec.log_points(X[okl], None, name=f"{log_name}_nonlinear")
@@ -223,19 +229,18 @@ class IncrementalMapper:
         if self.cfg["ba_solver"] == "schur":
             res = bundle_adjust_schur(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
                                       max_iters=max_nfev, ftol=ftol)
-        else:
+        else:  # "scipy" (the options' choices admit nothing else)
             res = bundle_adjust(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
                                 max_nfev=max_nfev, ftol=ftol, use_analytic=self.cfg["ba_jacobian"] == "analytic")
         self.r.cam_from_world[cams] = res.cam_from_world
         self.r.points[pts] = res.points
         self.n_ba += 1
         self.r.ba_costs.append((res.initial_cost, res.final_cost))
-        if self.rec is not None:
-            self.rec.set_step(self.ba_step)
-            self.rec.log_scalar("ba_cost_initial", res.initial_cost)
-            self.rec.log_scalar("ba_cost", res.final_cost)
-            self.rec.log_scalar("ba_rmse_px", res.final_rmse_px)
-            self.ba_step += 1
+        self.rec.set_step(self.ba_step)
+        self.rec.log_scalar("ba_cost_initial", res.initial_cost)
+        self.rec.log_scalar("ba_cost", res.final_cost)
+        self.rec.log_scalar("ba_rmse_px", res.final_rmse_px)
+        self.ba_step += 1
 
     def mean_reprojection_error(self) -> float:
         t = self.tracks
@@ -325,8 +330,7 @@ class IncrementalMapper:
         self.r.stats["init_median_angle_deg"] = med
         n = self.triangulate(nonlinear=self.cfg["nonlinear_triangulation"], log_name="init_points")
         self.log(f"initial pair ({i},{j}): {n} points")
-        self._log_progress(i)
-        self._log_progress(j)
+        self._log_progress()
         self._global_refine(self.cfg["ba_max_nfev"])
         return True
 
@@ -437,7 +441,7 @@ class IncrementalMapper:
                 last_ba = n_reg
             else:
                 self.filter_points()
-            self._log_progress(img)
+            self._log_progress()
         self._global_refine(self.cfg["final_ba_max_nfev"], rounds=3, ftol=1e-6)
         self.r.stats["mean_reproj_error_px"] = self.mean_reprojection_error()
         self.r.stats["n_points"] = int(np.isfinite(self.r.points[:, 0]).sum())
@@ -454,13 +458,22 @@ class IncrementalMapper:
         first[self.tracks.obs_track[::-1]] = np.arange(len(self.tracks.obs_track))[::-1]
         return self.r.points[ok], self.obs_color[first[ok]]
 
-    def _log_progress(self, img: int) -> None:
-        if self.rec is None:
+    def _sizes(self) -> list[tuple[int, int]]:
+        """(width, height) per image: the images' own, else twice the principal point."""
+        if self.images is not None:
+            return [(int(im.shape[1]), int(im.shape[0])) for im in self.images]
+        return [(int(2 * k[0, 2]), int(2 * k[1, 2])) for k in self.K]
+
+    def _log_progress(self) -> None:
+        """After a registration (or the initial pair): every registered camera (a new model's first call clears the
+        previous model's), the points and the reprojection error, at frame = registration count - 1."""
+        if not self.rec.enabled:
             return
-        k = len(self.r.order) - 1
-        self.rec.set_frame(k)
-        h, w = (self.images[img].shape[:2] if self.images is not None else (int(2 * self.K[img][1, 2]), int(2 * self.K[img][0, 2])))
-        self.rec.log_camera(img, invert_pose(self.r.cam_from_world[img]), self.K[img], (w, h))
+        self.rec.set_frame(len(self.r.order) - 1)
+        world_from_cam = np.full_like(self.r.cam_from_world, np.nan)
+        reg = self.r.registered
+        world_from_cam[reg] = invert_pose(self.r.cam_from_world[reg])
+        self.rec.log_cameras(world_from_cam, self.K, self._sizes(), reg)
         pts, cols = self.point_cloud()
         self.rec.log_points(pts, cols)
         err = self.mean_reprojection_error()

@@ -8,6 +8,8 @@ Presets:
            E from F with singular values (1, 1, 0), four (R, C) candidates + cheirality, linear +
            nonlinear triangulation, own linear PnP in RANSAC + nonlinear PnP (quaternion), BA by scipy least_squares
            with the visibility pattern as the Jacobian's sparsity.
+Options are SfMOptions; presets override some of them. The method reads no reference data (reference_needs is
+empty); the given matches, where a dataset has them, come from Inputs.matches.
 
 Where the seeds are vague or wrong (estimator-level notes sit in epipolar.py, triangulation.py, pnp.py,
 bundle.py):
@@ -27,108 +29,124 @@ bundle.py):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from harness.core.errors import HarnessError
 from harness.core.geometry import invert_pose
-from harness.core.method import MethodResult, StageTimer
+from harness.core.method import Method, MethodResult, StageTimer
+from harness.core.options import Options, option
 from methods.sfm.features import (
-    correspondences_from_scene_matches, match_all_pairs, sift_features, verify_all,
+    correspondences_from_given_matches, match_all_pairs, sift_features, verify_all,
 )
 from methods.sfm.incremental import IncrementalMapper
-
-_DEFAULT = {
-    "front_end": "auto",  # auto (given matches if the scene has them, else SIFT) | sift | matches
-    "n_features": 8000,  # SIFT features per image
-    "sift_contrast": 0.02,  # cv2 SIFT contrastThreshold (lower: more, weaker features)
-    "root_sift": True,
-    "ratio": 0.8,  # Lowe ratio test
-    "mutual": True,  # cross-check matches
-    "verify": "usac_magsac",  # two-view verification: usac_magsac | ransac_e (cv2, 5-point) | ransac_f (own 8-point)
-    "verify_threshold_px": 1.0,  # RANSAC inlier threshold (Sampson / epipolar distance) [px]
-    "min_pair_inliers": 15,  # verified pair needs this many inliers
-    "max_h_ratio": 0.9,  # pair is "planar" (no initial pair) if a homography explains this share of inliers
-    "init_pose": "five_point",  # initial relative pose: five_point (cv2 USAC_MAGSAC E) | from_f (E = K^T F K)
-    "init_candidates": 10,  # initial pair: best-scoring of the pairs with most inliers
-    "init_min_points": 50,
-    "init_angle_target_deg": 8.0,  # pair score = points * min(1, median angle / this)
-    "nonlinear_triangulation": True,  # refine the initial pair's points by reprojection error
-    "pnp": "sqpnp",  # sqpnp | epnp | ap3p (cv2 solvePnPRansac) | linear (own 6-point DLT RANSAC)
-    "pnp_threshold_px": 4.0,
-    "pnp_refine": True,  # nonlinear PnP (quaternion) after RANSAC
-    "min_pnp_inliers": 20,
-    "max_reproj_px": 4.0,  # drop observations above this after triangulation / BA
-    "min_tri_angle_deg": 1.5,  # drop points with a smaller triangulation angle
-    "ba_loss": "cauchy",  # robust loss: linear | huber | soft_l1 | cauchy
-    "ba_f_scale": 1.0,  # robust loss scale [px]
-    "ba_solver": "schur",  # schur (own LM, Schur complement, IRLS) | scipy (least_squares, sparse Jacobian, lsmr)
-    "ba_jacobian": "analytic",  # scipy solver: analytic | sparsity (finite differences over the visibility pattern)
-    "ba_growth": 1.3,  # global BA when the registered count grew by this factor since the last one
-    "ba_every_until": 4,  # ... and after every registration up to this many views
-    "ba_max_nfev": 20,
-    "ba_ftol": 1e-4,  # relative cost decrease that ends an intermediate BA (the final one uses 1e-6)
-    "final_ba_max_nfev": 60,
-    "max_models": 3,  # when views stay unregistered, grow new models from pairs among them; keep the largest
-    "n_log_pairs": 6,  # pairs whose matches go to the recording (before / after RANSAC)
-    "threads": 0,  # threads for pairwise matching and verification (0: one per core; results do not depend on it)
-    "blas_threads": 1,  # OpenBLAS threads during the run (small dense problems: 1 is fastest); 0 = unchanged
-}
-
-_SEED = {**_DEFAULT, "verify": "ransac_f", "verify_threshold_px": 1.5, "init_pose": "from_f", "pnp": "linear",
-         "ba_solver": "scipy",
-         # scipy applies the loss per residual coordinate; Cauchy there down-weights good residuals too much
-         "ba_loss": "soft_l1"}
+from methods.sfm.visual import log_matches
 
 
-class SfM:
+@dataclass(frozen=True)
+class SfMOptions(Options):
+    front_end: str = option("auto", "auto (the given matches if the scene has them, else SIFT) | sift | matches",
+                            choices=("auto", "sift", "matches"))
+    n_features: int = option(8000, "SIFT features per image (0: every feature found)", minimum=0)
+    sift_contrast: float = option(0.02, "cv2 SIFT contrastThreshold (lower: more, weaker features)", minimum=0.0)
+    root_sift: bool = option(True, "RootSIFT descriptors (L1-normalise, square root) instead of plain SIFT")
+    ratio: float = option(0.8, "Lowe ratio test", minimum=0.0, maximum=1.0)
+    mutual: bool = option(True, "cross-check matches (each is the other's nearest neighbour)")
+    verify: str = option("usac_magsac", "two-view verification: usac_magsac | ransac_e (cv2, 5-point) | "
+                         "ransac_f (own 8-point)", choices=("usac_magsac", "ransac_e", "ransac_f"))
+    verify_threshold_px: float = option(1.0, "RANSAC inlier threshold (Sampson / epipolar distance) [px]",
+                                        minimum=0.0)
+    min_pair_inliers: int = option(15, "a verified pair needs this many inliers", minimum=0)
+    max_h_ratio: float = option(0.9, "a pair is planar (never the initial pair) if a homography explains this share "
+                                "of its inliers", minimum=0.0, maximum=1.0)
+    init_pose: str = option("five_point", "initial relative pose: five_point (cv2 USAC_MAGSAC E) | from_f "
+                            "(E = K^T F K)", choices=("five_point", "from_f"))
+    init_candidates: int = option(10, "initial pair: the best-scoring of this many pairs with most inliers",
+                                  minimum=1)
+    init_min_points: int = option(50, "an initial pair needs this many good triangulated points", minimum=0)
+    init_angle_target_deg: float = option(8.0, "initial pair score = points * min(1, median angle / this) [deg]",
+                                          minimum=1e-3)
+    nonlinear_triangulation: bool = option(True, "refine the initial pair's points by reprojection error")
+    pnp: str = option("sqpnp", "sqpnp | epnp | p3p | ap3p (cv2 solvePnPRansac) | linear (own 6-point DLT RANSAC)",
+                      choices=("sqpnp", "epnp", "p3p", "ap3p", "linear"))
+    pnp_threshold_px: float = option(4.0, "PnP RANSAC inlier threshold [px]", minimum=0.0)
+    pnp_refine: bool = option(True, "nonlinear PnP (quaternion) after RANSAC")
+    min_pnp_inliers: int = option(20, "a view is registered with at least this many PnP inliers", minimum=0)
+    max_reproj_px: float = option(4.0, "drop observations above this reprojection error after triangulation / BA "
+                                  "[px]", minimum=0.0)
+    min_tri_angle_deg: float = option(1.5, "drop points with a smaller triangulation angle [deg]", minimum=0.0,
+                                      maximum=180.0)
+    ba_loss: str = option("cauchy", "bundle adjustment robust loss", choices=("linear", "huber", "soft_l1", "cauchy"))
+    ba_f_scale: float = option(1.0, "robust loss scale [px]", minimum=1e-6)
+    ba_solver: str = option("schur", "schur (own LM, Schur complement, IRLS) | scipy (least_squares, sparse "
+                            "Jacobian, lsmr)", choices=("schur", "scipy"))
+    ba_jacobian: str = option("analytic", "scipy solver's Jacobian: analytic | sparsity (finite differences over "
+                              "the visibility pattern)", choices=("analytic", "sparsity"))
+    ba_growth: float = option(1.3, "global BA when the registered count grew by this factor since the last one",
+                              minimum=1.0)
+    ba_every_until: int = option(4, "... and after every registration up to this many views", minimum=0)
+    ba_max_nfev: int = option(20, "iterations of an intermediate BA", minimum=1)
+    ba_ftol: float = option(1e-4, "relative cost decrease that ends an intermediate BA (the final one uses 1e-6)",
+                            minimum=0.0)
+    final_ba_max_nfev: int = option(60, "iterations of the final BA", minimum=1)
+    max_models: int = option(3, "when views stay unregistered, grow new models from pairs among them; keep the "
+                             "largest", minimum=1)
+    n_log_pairs: int = option(6, "pairs whose matches go to the recording (before / after RANSAC)", minimum=0)
+    threads: int = option(0, "threads for pairwise matching and verification (0: one per core; results do not "
+                          "depend on it)", minimum=0)
+    blas_threads: int = option(1, "OpenBLAS threads during the run (small dense problems: 1 is fastest); "
+                               "0 = unchanged", minimum=0)
+
+
+class SfM(Method):
     name = "sfm"
     description = "classical incremental SfM written in this project (8-point/5-point, PnP, sparse BA)"
-    presets = {"default": _DEFAULT, "seed": _SEED}
+    Options = SfMOptions
+    presets = {
+        "default": {},
+        "seed": {"verify": "ransac_f", "verify_threshold_px": 1.5, "init_pose": "from_f", "pnp": "linear",
+                 "ba_solver": "scipy",
+                 # scipy applies the loss per residual coordinate; Cauchy there down-weights good residuals too much
+                 "ba_loss": "soft_l1"},
+    }
+    min_images = 2
 
-    def __init__(self, config: dict, device: str = "cpu", seed: int = 0) -> None:
-        self.config = {**self.presets["default"], **(config or {})}
-        self.device = device
-        self.seed = int(seed)
-
-    def run(self, scene, recorder=None) -> MethodResult:
+    def run(self, inputs, recorder, probe) -> MethodResult:
+        """Reconstruct `inputs` (harness.core.scene.Inputs): poses of the registered views, sparse points."""
         from methods.sfm._blas import blas_threads
 
-        with blas_threads(int(self.config["blas_threads"])):
-            return self._run(scene, recorder)
+        with blas_threads(self.options.blas_threads):
+            return self._run(inputs, recorder)
 
-    def _run(self, scene, recorder=None) -> MethodResult:
+    def _run(self, inputs, rec) -> MethodResult:
         import cv2
 
-        from harness.core.errors import HarnessError
-
-        cfg = self.config
+        opts = self.options
         cv2.setRNGSeed(self.seed)
         rng = np.random.default_rng(self.seed)
         timer = StageTimer()
-        rec = recorder
-        log = (lambda msg: rec.log_text(msg)) if rec is not None else (lambda msg: None)
-        n = scene.n_images
-        front = cfg["front_end"]
+        n = inputs.n_images
+        front = opts.front_end
         if front == "auto":
-            front = "matches" if scene.matches else "sift"
-        if front == "matches" and not scene.matches:
-            raise HarnessError(f"{scene.name}: front_end=matches but the scene has no given correspondences")
-        if front not in ("sift", "matches"):
-            raise HarnessError(f"sfm: front_end={front!r}: expected auto, sift or matches")
+            front = "matches" if inputs.matches else "sift"
+        if front == "matches" and not inputs.matches:
+            raise HarnessError(f"{inputs.name}: front_end=matches but the scene has no given correspondences")
         with timer("features"):
             if front == "sift":
-                corr = sift_features(scene.images, int(cfg["n_features"]), bool(cfg["root_sift"]), float(cfg["sift_contrast"]))
+                corr = sift_features(inputs.images, opts.n_features, opts.root_sift, opts.sift_contrast)
             else:
-                corr, raw = correspondences_from_scene_matches(scene)
+                corr, raw = correspondences_from_given_matches(inputs.matches, n)
         with timer("matching"):
             if front == "sift":
-                raw = match_all_pairs(corr, float(cfg["ratio"]), bool(cfg["mutual"]), workers=int(cfg["threads"]))
-            verify_all(corr, raw, scene.K, cfg["verify"], float(cfg["verify_threshold_px"]), int(cfg["min_pair_inliers"]),
-                       rng, max_h_ratio=float(cfg["max_h_ratio"]), workers=int(cfg["threads"]))
-        self._log_matches(scene, corr, rec)
+                raw = match_all_pairs(corr, opts.ratio, opts.mutual, workers=opts.threads)
+            verify_all(corr, raw, inputs.K, opts.verify, opts.verify_threshold_px, opts.min_pair_inliers, rng,
+                       max_h_ratio=opts.max_h_ratio, workers=opts.threads)
+        self._log_matches(inputs, corr, rec)
         n_good = sum(pm.kind != "failed" for pm in corr.pairs.values())
-        log(f"sfm: {n_good}/{len(corr.pairs)} verified pairs ({front} front end, {cfg['verify']})")
+        rec.log_text(f"sfm: {n_good}/{len(corr.pairs)} verified pairs ({front} front end, {opts.verify})")
         with timer("mapping"):
-            mapper = IncrementalMapper(corr, scene.K, cfg, rng, rec, scene.images, log)
+            mapper = IncrementalMapper(corr, inputs.K, opts, rng, rec, inputs.images, rec.log_text)
             r = mapper.run()
         world_from_cam = np.full((n, 4, 4), np.nan)
         world_from_cam[r.registered] = invert_pose(r.cam_from_world[r.registered])
@@ -144,19 +162,18 @@ class SfM:
             stats["init_pair_i"], stats["init_pair_j"] = map(int, r.stats["init_pair"])
         unreg = [i for i in range(n) if not r.registered[i]]
         if unreg:
-            log(f"sfm: unregistered images: {unreg}")
-        if rec is not None:
-            sizes = [scene.image_size(i) for i in range(n)]
-            rec.log_cameras(world_from_cam, scene.K, sizes, r.registered)
-            rec.log_points(pts, cols)
+            rec.log_text(f"sfm: unregistered images: {unreg}")
+        rec.log_cameras(world_from_cam, inputs.K, inputs.sizes(), r.registered)
+        rec.log_points(pts, cols)
         return MethodResult(world_from_cam, r.registered, None, pts, cols, stats, dict(timer.times))
 
-    def _log_matches(self, scene, corr, rec) -> None:
-        if rec is None or not getattr(rec, "enabled", True):
+    def _log_matches(self, inputs, corr, rec) -> None:
+        """The `n_log_pairs` pairs with most inliers: raw matches and RANSAC inliers (methods.sfm.visual)."""
+        if not rec.enabled:
             return
-        ranked = sorted(corr.pairs.items(), key=lambda kv: -kv[1].n_inliers)[: int(self.config["n_log_pairs"])]
+        ranked = sorted(corr.pairs.items(), key=lambda kv: -kv[1].n_inliers)[: self.options.n_log_pairs]
         for (i, j), pm in ranked:
             uv_i = corr.keypoints[i][pm.idx_i]
             uv_j = corr.keypoints[j][pm.idx_j]
-            rec.log_matches(i, j, scene.images[i], scene.images[j], uv_i, uv_j, None, "raw")
-            rec.log_matches(i, j, scene.images[i], scene.images[j], uv_i, uv_j, pm.inliers, "ransac")
+            log_matches(rec, i, j, inputs.images[i], inputs.images[j], uv_i, uv_j, None, "raw")
+            log_matches(rec, i, j, inputs.images[i], inputs.images[j], uv_i, uv_j, pm.inliers, "ransac")
