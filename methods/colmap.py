@@ -10,6 +10,8 @@ cx_colmap = cx + 0.5 (likewise cy) and COLMAP keypoints are shifted by -0.5 befo
 Determinism: images are imported into the database in scene order before the (multi-threaded) extraction,
 so image and camera ids never depend on thread timing; with that, runs with the same seed give the same poses
 (to ~1e-15) on all cores. Everything runs on the CPU (the `device` argument is ignored).
+The workspace is a harness.core.tempdirs.run_tempdir ("pose-harness-tmp-colmap-<pid>-..."), removed on every
+exit path. Neither baseline reads reference data (reference_needs is empty).
 Written against pycolmap 4.2.1 (image.cam_from_world() is a method there; options live in
 FeatureExtractionOptions / FeatureMatchingOptions / IncrementalPipelineOptions / GlobalPipelineOptions).
 """
@@ -17,28 +19,45 @@ FeatureExtractionOptions / FeatureMatchingOptions / IncrementalPipelineOptions /
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from harness.core.geometry import invert_pose, make_pose
-from harness.core.method import MethodResult, StageTimer
+from harness.core.method import Method, MethodResult, StageTimer
+from harness.core.options import Options, option
+from harness.core.tempdirs import run_tempdir
 
 # COLMAP pixel (0.5, 0.5) is the centre of the top-left pixel; the harness puts it at (0, 0).
 COLMAP_PIXEL_OFFSET = 0.5
 
-_COMMON_DEFAULT = {
-    "max_num_features": 8192,  # SIFT features per image
-    "max_image_size": -1,  # -1: full resolution; else downscale inside COLMAP (intrinsics follow)
-    "num_threads": -1,  # -1: all cores
-    "max_ratio": 0.8,  # Lowe ratio test
-    "max_error_px": 4.0,  # RANSAC threshold of two-view verification
-    "min_num_inliers": 15,  # verified pair needs this many inliers
-    "n_keypoint_images": 3,  # how many images' keypoints to log to the recording
-    "verbose": False,  # show COLMAP's INFO log on stderr
-}
+
+@dataclass(frozen=True)
+class ColmapFrontEndOptions(Options):
+    """Options both baselines share: features, matching, verification, logging, and the mapper's model size."""
+
+    max_num_features: int = option(8192, "SIFT features per image", minimum=1)
+    max_image_size: int = option(-1, "-1: full resolution; else downscale inside COLMAP (intrinsics follow) [px]",
+                                 minimum=-1)
+    num_threads: int = option(-1, "threads for extraction, matching and mapping (-1 or 0: all cores)", minimum=-1)
+    max_ratio: float = option(0.8, "Lowe ratio test", minimum=0.0, maximum=1.0)
+    max_error_px: float = option(4.0, "RANSAC threshold of two-view verification [px]", minimum=0.0)
+    min_num_inliers: int = option(15, "a verified pair needs this many inliers", minimum=0)
+    n_keypoint_images: int = option(3, "how many images' keypoints to log to the recording", minimum=0)
+    verbose: bool = option(False, "show COLMAP's INFO log on stderr")
+    min_model_size: int = option(3, "smallest reconstruction (registered images) the mapper keeps", minimum=1)
+
+
+@dataclass(frozen=True)
+class ColmapIncrementalOptions(ColmapFrontEndOptions):
+    """COLMAP's incremental mapper: its own registration thresholds by default."""
+
+    init_min_num_inliers: int = option(100, "the initial pair needs this many verified inliers", minimum=0)
+    abs_pose_min_num_inliers: int = option(30, "an image is registered with at least this many PnP inliers",
+                                           minimum=0)
+    abs_pose_min_inlier_ratio: float = option(0.25, "... and at least this share of its 2D-3D matches as inliers",
+                                              minimum=0.0, maximum=1.0)
 
 
 def _group_by_intrinsics(K: np.ndarray, sizes_wh: list[tuple[int, int]]) -> list[list[int]]:
@@ -68,134 +87,131 @@ def world_from_cam_from_rigid3d(cam_from_world) -> np.ndarray:
     return invert_pose(make_pose(m[:, :3], m[:, 3]))
 
 
-class _ColmapBase:
-    """Shared front end (workspace, features, matching) and result conversion."""
+class _ColmapBase(Method):
+    """Shared front end (workspace, features, matching) and result conversion; subclasses provide `_map`."""
 
-    name = "colmap-base"
-    description = ""
-    presets: dict[str, dict] = {}
+    min_images = 2
 
-    def __init__(self, config: dict, device: str = "cpu", seed: int = 0) -> None:
-        self.config = {**self.presets["default"], **(config or {})}
-        self.device = device
-        self.seed = int(seed)
-
-    # -- to be provided by subclasses
     def _map(self, pycolmap, db_path: Path, image_dir: Path, out_dir: Path, threads: int) -> dict:
+        """Run the mapper on the matched database; {model id: pycolmap.Reconstruction}."""
         raise NotImplementedError
 
-    def run(self, scene, recorder=None) -> MethodResult:
+    def run(self, inputs, recorder, probe) -> MethodResult:
+        """Reconstruct `inputs` (harness.core.scene.Inputs) with COLMAP; the largest model's poses and points."""
         import pycolmap
 
-        rec = recorder if recorder is not None else _NullRecorder()
-        cfg = self.config
-        n = len(scene.images)
-        timer = StageTimer()
-        threads = int(cfg["num_threads"])
-        if threads <= 0:
-            threads = os.cpu_count() or 1
+        n = inputs.n_images
+        threads = self.options.num_threads if self.options.num_threads > 0 else (os.cpu_count() or 1)
         pycolmap.set_random_seed(self.seed)
         # COLMAP logs every step at INFO; keep stderr for warnings unless asked (restored below).
         old_level = pycolmap.logging.minloglevel
-        if not cfg["verbose"]:
+        if not self.options.verbose:
             pycolmap.logging.minloglevel = 1
-        sizes_wh = [(int(im.shape[1]), int(im.shape[0])) for im in scene.images]
-        workspace = Path(tempfile.mkdtemp(prefix=f"harness_{self.name}_"))
         try:
-            image_dir = workspace / "images"
-            image_dir.mkdir()
-            out_dir = workspace / "sparse"
-            out_dir.mkdir()
-            db_path = workspace / "database.db"
-            # Names inside the workspace are index-based, so odd or duplicate scene names cannot collide.
-            names = [f"{i:05d}.png" for i in range(n)]
-            index_of = {nm: i for i, nm in enumerate(names)}
-            import cv2
-
-            for nm, im in zip(names, scene.images):
-                cv2.imwrite(str(image_dir / nm), np.ascontiguousarray(im[..., ::-1]))
-            rec.log_text(f"{self.name}: {n} images written to workspace")
-
-            with timer("features"):
-                extraction = pycolmap.FeatureExtractionOptions()
-                extraction.num_threads = threads
-                extraction.use_gpu = False
-                extraction.max_image_size = int(cfg["max_image_size"])
-                extraction.sift.max_num_features = int(cfg["max_num_features"])
-                # Import first, in a fixed order, so image and camera ids do not depend on which extraction
-                # thread finishes first (the mappers' choices depend on the ids). SINGLE within one call:
-                # the images of this K share one camera.
-                pycolmap.Database.open(db_path).close()  # creates the empty database
-                for group in _group_by_intrinsics(scene.K, sizes_wh):
-                    reader = pycolmap.ImageReaderOptions()
-                    reader.camera_model = "PINHOLE"
-                    reader.camera_params = ",".join(f"{v:.17g}" for v in colmap_params_from_K(scene.K[group[0]]))
-                    pycolmap.import_images(
-                        db_path,
-                        image_dir,
-                        camera_mode=pycolmap.CameraMode.SINGLE,
-                        image_names=[names[i] for i in group],
-                        options=reader,
-                    )
-                pycolmap.extract_features(
-                    db_path,
-                    image_dir,
-                    image_names=names,
-                    extraction_options=extraction,
-                    device=pycolmap.Device.cpu,
-                )
-            rec.log_text(f"{self.name}: features extracted in {timer.times['features']:.1f} s")
-            self._log_keypoints(pycolmap, db_path, index_of, rec)
-
-            with timer("matching"):
-                matching = pycolmap.FeatureMatchingOptions()
-                matching.num_threads = threads
-                matching.use_gpu = False
-                matching.sift.max_ratio = float(cfg["max_ratio"])
-                verification = pycolmap.TwoViewGeometryOptions()
-                verification.min_num_inliers = int(cfg["min_num_inliers"])
-                verification.ransac.max_error = float(cfg["max_error_px"])
-                verification.ransac.random_seed = self.seed
-                pycolmap.match_exhaustive(
-                    db_path,
-                    matching_options=matching,
-                    verification_options=verification,
-                    device=pycolmap.Device.cpu,
-                )
-            with pycolmap.Database.open(db_path) as db:
-                n_pairs = db.num_verified_image_pairs()
-            rec.log_text(f"{self.name}: {n_pairs} verified pairs in {timer.times['matching']:.1f} s")
-
-            with timer("mapping"):
-                try:
-                    models = self._map(pycolmap, db_path, image_dir, out_dir, threads)
-                except Exception as exc:  # COLMAP signals "nothing reconstructed" in several ways
-                    models = {}
-                    rec.log_text(f"{self.name}: mapping failed: {exc}", level="WARN")
-            if not models:
-                rec.log_text(f"{self.name}: no reconstruction", level="WARN")
-                result = MethodResult.empty(n)
-                result.stats = {"n_models": 0, "n_points": 0, "n_verified_pairs": int(n_pairs),
-                                "failure": "no reconstruction"}
-                result.time_s = dict(timer.times)
-                return result
-            recon = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
-            result = self._result_from_reconstruction(recon, index_of, scene.K)
-            result.stats["n_models"] = len(models)
-            result.stats["n_verified_pairs"] = int(n_pairs)
-            result.time_s = dict(timer.times)
+            # Named pose-harness-tmp-colmap-<pid>-...; removed on every exit path, Ctrl-C included.
+            with run_tempdir("colmap") as workspace:
+                result = self._reconstruct(pycolmap, inputs, workspace, threads, recorder)
         finally:
-            shutil.rmtree(workspace, ignore_errors=True)
             pycolmap.logging.minloglevel = old_level
-
-        rec.log_text(
+        if not result.registered.any():
+            return result
+        recorder.log_text(
             f"{self.name}: registered {int(result.registered.sum())}/{n} images, "
             f"{result.stats['n_points']} points, reprojection error {result.stats['mean_reproj_error_px']:.3f} px"
         )
-        rec.log_cameras(result.world_from_cam, scene.K, sizes_wh, result.registered)
+        recorder.log_cameras(result.world_from_cam, inputs.K, inputs.sizes(), result.registered)
         if result.points is not None and len(result.points):
-            rec.log_points(result.points, result.point_colors)
-        rec.log_scalar("reproj_error_px", result.stats["mean_reproj_error_px"])
+            recorder.log_points(result.points, result.point_colors)
+        recorder.log_scalar("reproj_error_px", result.stats["mean_reproj_error_px"])
+        return result
+
+    def _reconstruct(self, pycolmap, inputs, workspace: Path, threads: int, rec) -> MethodResult:
+        """Images, features, matches and mapping inside `workspace`; an empty result when nothing is reconstructed."""
+        opts = self.options
+        n = inputs.n_images
+        timer = StageTimer()
+        image_dir = workspace / "images"
+        image_dir.mkdir()
+        out_dir = workspace / "sparse"
+        out_dir.mkdir()
+        db_path = workspace / "database.db"
+        # Names inside the workspace are index-based, so odd or duplicate scene names cannot collide.
+        names = [f"{i:05d}.png" for i in range(n)]
+        index_of = {nm: i for i, nm in enumerate(names)}
+        import cv2
+
+        for nm, im in zip(names, inputs.images):
+            cv2.imwrite(str(image_dir / nm), np.ascontiguousarray(im[..., ::-1]))
+        rec.log_text(f"{self.name}: {n} images written to workspace")
+
+        with timer("features"):
+            extraction = pycolmap.FeatureExtractionOptions()
+            extraction.num_threads = threads
+            extraction.use_gpu = False
+            extraction.max_image_size = opts.max_image_size
+            extraction.sift.max_num_features = opts.max_num_features
+            # Import first, in a fixed order, so image and camera ids do not depend on which extraction
+            # thread finishes first (the mappers' choices depend on the ids). SINGLE within one call:
+            # the images of this K share one camera.
+            pycolmap.Database.open(db_path).close()  # creates the empty database
+            for group in _group_by_intrinsics(inputs.K, inputs.sizes()):
+                reader = pycolmap.ImageReaderOptions()
+                reader.camera_model = "PINHOLE"
+                reader.camera_params = ",".join(f"{v:.17g}" for v in colmap_params_from_K(inputs.K[group[0]]))
+                pycolmap.import_images(
+                    db_path,
+                    image_dir,
+                    camera_mode=pycolmap.CameraMode.SINGLE,
+                    image_names=[names[i] for i in group],
+                    options=reader,
+                )
+            pycolmap.extract_features(
+                db_path,
+                image_dir,
+                image_names=names,
+                extraction_options=extraction,
+                device=pycolmap.Device.cpu,
+            )
+        rec.log_text(f"{self.name}: features extracted in {timer.times['features']:.1f} s")
+        self._log_keypoints(pycolmap, db_path, index_of, rec)
+
+        with timer("matching"):
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.num_threads = threads
+            matching.use_gpu = False
+            matching.sift.max_ratio = opts.max_ratio
+            verification = pycolmap.TwoViewGeometryOptions()
+            verification.min_num_inliers = opts.min_num_inliers
+            verification.ransac.max_error = opts.max_error_px
+            verification.ransac.random_seed = self.seed
+            pycolmap.match_exhaustive(
+                db_path,
+                matching_options=matching,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
+        with pycolmap.Database.open(db_path) as db:
+            n_pairs = db.num_verified_image_pairs()
+        rec.log_text(f"{self.name}: {n_pairs} verified pairs in {timer.times['matching']:.1f} s")
+
+        with timer("mapping"):
+            try:
+                models = self._map(pycolmap, db_path, image_dir, out_dir, threads)
+            except Exception as exc:  # COLMAP signals "nothing reconstructed" in several ways
+                models = {}
+                rec.log_text(f"{self.name}: mapping failed: {exc}", level="WARN")
+        if not models:
+            rec.log_text(f"{self.name}: no reconstruction", level="WARN")
+            result = MethodResult.empty(n)
+            result.stats = {"n_models": 0, "n_points": 0, "n_verified_pairs": int(n_pairs),
+                            "failure": "no reconstruction"}
+            result.time_s = dict(timer.times)
+            return result
+        recon = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+        result = self._result_from_reconstruction(recon, index_of, inputs.K)
+        result.stats["n_models"] = len(models)
+        result.stats["n_verified_pairs"] = int(n_pairs)
+        result.time_s = dict(timer.times)
         return result
 
     def _result_from_reconstruction(self, recon, index_of: dict[str, int], K_scene: np.ndarray) -> MethodResult:
@@ -225,8 +241,9 @@ class _ColmapBase:
         return MethodResult(world_from_cam, registered, K=K, points=points, point_colors=colors, stats=stats)
 
     def _log_keypoints(self, pycolmap, db_path: Path, index_of: dict[str, int], rec) -> None:
-        k = int(self.config["n_keypoint_images"])
-        if k <= 0 or isinstance(rec, _NullRecorder):
+        """The first `n_keypoint_images` images' SIFT keypoints over their images (harness pixel convention)."""
+        k = self.options.n_keypoint_images
+        if k <= 0 or not rec.enabled:
             return
         with pycolmap.Database.open(db_path) as db:
             images = sorted(db.read_all_images(), key=lambda im: im.name)[:k]
@@ -235,37 +252,23 @@ class _ColmapBase:
                 rec.log_keypoints(index_of[im.name], uv)
 
 
-class _NullRecorder:
-    """Stand-in when run() is given no recorder: every call is a no-op."""
-
-    path = None
-
-    def __getattr__(self, _name):
-        return lambda *a, **k: None
-
-
 class ColmapIncremental(_ColmapBase):
     name = "colmap"
     description = "COLMAP incremental SfM via pycolmap (SIFT, exhaustive matching, known intrinsics)"
+    Options = ColmapIncrementalOptions
     # COLMAP's own mapper thresholds by default; "sparse" relaxes image registration for sparse rings with
     # few matches per pair (templeSparseRing: 13/16 registered in 2 models by default, 16/16 with "sparse").
-    _MAPPER_DEFAULT = {
-        "min_model_size": 3,
-        "init_min_num_inliers": 100,
-        "abs_pose_min_num_inliers": 30,
-        "abs_pose_min_inlier_ratio": 0.25,
-    }
     presets = {
-        "default": {**_COMMON_DEFAULT, **_MAPPER_DEFAULT},
-        "fast": {**_COMMON_DEFAULT, **_MAPPER_DEFAULT, "max_num_features": 4096},
-        "sparse": {**_COMMON_DEFAULT, **_MAPPER_DEFAULT, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1},
+        "default": {},
+        "fast": {"max_num_features": 4096},
+        "sparse": {"abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1},
     }
 
     def _map(self, pycolmap, db_path, image_dir, out_dir, threads):
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = threads
         opts.random_seed = self.seed
-        opts.min_model_size = int(self.config["min_model_size"])
+        opts.min_model_size = self.options.min_model_size
         # Known intrinsics: never refine them.
         opts.ba_refine_focal_length = False
         opts.ba_refine_principal_point = False
@@ -274,9 +277,9 @@ class ColmapIncremental(_ColmapBase):
         opts.mapper.abs_pose_refine_extra_params = False
         opts.mapper.num_threads = threads
         opts.mapper.random_seed = self.seed
-        opts.mapper.init_min_num_inliers = int(self.config["init_min_num_inliers"])
-        opts.mapper.abs_pose_min_num_inliers = int(self.config["abs_pose_min_num_inliers"])
-        opts.mapper.abs_pose_min_inlier_ratio = float(self.config["abs_pose_min_inlier_ratio"])
+        opts.mapper.init_min_num_inliers = self.options.init_min_num_inliers
+        opts.mapper.abs_pose_min_num_inliers = self.options.abs_pose_min_num_inliers
+        opts.mapper.abs_pose_min_inlier_ratio = self.options.abs_pose_min_inlier_ratio
         opts.triangulation.random_seed = self.seed
         return pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
 
@@ -284,16 +287,17 @@ class ColmapIncremental(_ColmapBase):
 class ColmapGlobal(_ColmapBase):
     name = "glomap"
     description = "GLOMAP global SfM via pycolmap.global_mapping (SIFT, exhaustive matching, known intrinsics)"
+    Options = ColmapFrontEndOptions
     presets = {
-        "default": {**_COMMON_DEFAULT, "min_model_size": 3},
-        "fast": {**_COMMON_DEFAULT, "max_num_features": 4096, "min_model_size": 3},
+        "default": {},
+        "fast": {"max_num_features": 4096},
     }
 
     def _map(self, pycolmap, db_path, image_dir, out_dir, threads):
         opts = pycolmap.GlobalPipelineOptions()
         opts.num_threads = threads
         opts.random_seed = self.seed
-        opts.min_model_size = int(self.config["min_model_size"])
+        opts.min_model_size = self.options.min_model_size
         m = opts.mapper
         m.num_threads = threads
         m.random_seed = self.seed

@@ -14,6 +14,7 @@ from harness.core.geometry import (
     so3_exp,
     world_from_cam_from_cam_from_world,
 )
+from harness.core.method import run_on_scene
 from harness.core.metrics import evaluate_poses, relative_rotation_errors
 from harness.core.scene import Provenance, Scene
 from tests.conftest import require_data
@@ -61,9 +62,11 @@ def test_group_by_intrinsics_one_group_per_distinct_K_and_size():
 @pytest.mark.parametrize("cls", METHODS)
 def test_presets_share_the_default_keys(cls):
     assert "default" in cls.presets and "fast" in cls.presets
-    for preset in cls.presets.values():
-        assert set(preset) == set(cls.presets["default"])
-        assert all(type(preset[k]) is type(cls.presets["default"][k]) for k in preset)
+    default = cls.resolve("default").to_dict()
+    for name in cls.presets:
+        preset = cls.resolve(name).to_dict()  # presets are partial overrides of the options' defaults
+        assert set(preset) == set(default)
+        assert all(type(preset[k]) is type(default[k]) for k in preset)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -86,7 +89,7 @@ def _recorder(tmp_path, method: str):
 @pytest.mark.parametrize("cls", METHODS)
 def test_synthetic_scene_all_registered_and_accurate(cls, synthetic_scene, tmp_path):
     rec = _recorder(tmp_path, cls.name)
-    result = cls(dict(cls.presets["fast"]), "cpu", 0).run(synthetic_scene, rec)
+    result = run_on_scene(cls.create("fast"), synthetic_scene, rec)
     if rec is not None:
         rec.close()
         from rerun.chunk import RrdReader
@@ -112,9 +115,8 @@ def test_synthetic_scene_all_registered_and_accurate(cls, synthetic_scene, tmp_p
 @pytest.mark.parametrize("cls", METHODS)
 def test_same_seed_gives_same_poses(cls, synthetic_scene):
     # All cores: image ids must not depend on thread timing (they did before images were imported first).
-    cfg = dict(cls.presets["fast"])
-    a = cls(cfg, "cpu", 3).run(synthetic_scene, None)
-    b = cls(cfg, "cpu", 3).run(synthetic_scene, None)
+    a = run_on_scene(cls.create("fast", seed=3), synthetic_scene)
+    b = run_on_scene(cls.create("fast", seed=3), synthetic_scene)
     np.testing.assert_array_equal(a.registered, b.registered)
     np.testing.assert_allclose(a.world_from_cam, b.world_from_cam, atol=1e-9, equal_nan=True)
 
@@ -124,22 +126,71 @@ def test_one_camera_per_distinct_K_and_intrinsics_stay_fixed(synthetic_scene):
     # A 1e-3 px change keeps the images consistent but must give a second COLMAP camera.
     scene.K = scene.K.copy()
     scene.K[1::2, 0, 0] += 1e-3
-    result = ColmapIncremental(dict(ColmapIncremental.presets["fast"]), "cpu", 0).run(scene, None)
+    result = run_on_scene(ColmapIncremental.create("fast"), scene)
     assert result.registered.all()
     assert result.stats["n_cameras"] == 2
     np.testing.assert_allclose(result.K, scene.K, atol=1e-9)
 
 
-@pytest.mark.parametrize("cls", METHODS)
-def test_featureless_images_give_empty_result_not_exception(cls):
-    n = 4
+def _blank_scene(n: int = 4) -> Scene:
+    """n uniform grey 160 x 120 images: no features, so COLMAP reconstructs nothing (and quickly)."""
     images = [np.full((120, 160, 3), 128, np.uint8) for _ in range(n)]
     K = np.repeat(intrinsics_matrix(150, 150, 79.5, 59.5)[None], n, 0)
-    scene = Scene("blank", [f"{i}.png" for i in range(n)], images, K, None, Provenance("test", "", "none"))
-    result = cls(dict(cls.presets["fast"]), "cpu", 0).run(scene, None)
+    return Scene("blank", [f"{i}.png" for i in range(n)], images, K, None, Provenance("test", "", "none"))
+
+
+@pytest.mark.parametrize("cls", METHODS)
+def test_featureless_images_give_empty_result_not_exception(cls):
+    result = run_on_scene(cls.create("fast"), _blank_scene())
     assert not result.registered.any()
     assert np.isnan(result.world_from_cam).all()
     assert result.stats["n_models"] == 0 and "failure" in result.stats
+
+
+# --------------------------------------------------------------------------------------------------
+# Temporary workspace (issue 16)
+
+
+@pytest.mark.parametrize("cls,mapper", [(ColmapIncremental, "incremental_mapping"), (ColmapGlobal, "global_mapping")])
+def test_ctrl_c_during_mapping_leaves_no_temporary_folder(cls, mapper, tmp_path, monkeypatch):
+    import os
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    during = []
+
+    def interrupted(*args, **kwargs):
+        during.extend(p.name for p in tmp_path.glob("pose-harness-tmp-*"))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pycolmap, mapper, interrupted)
+    level = pycolmap.logging.minloglevel
+    with pytest.raises(KeyboardInterrupt):
+        run_on_scene(cls.create("fast"), _blank_scene())
+    assert len(during) == 1 and during[0].startswith(f"pose-harness-tmp-colmap-{os.getpid()}-"), during
+    assert not list(tmp_path.glob("pose-harness-tmp-*"))
+    assert pycolmap.logging.minloglevel == level
+
+
+def test_exception_before_mapping_leaves_no_temporary_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("extraction failed")
+
+    monkeypatch.setattr(pycolmap, "extract_features", broken)
+    with pytest.raises(RuntimeError, match="extraction failed"):
+        run_on_scene(ColmapIncremental.create("fast"), _blank_scene())
+    assert not list(tmp_path.glob("pose-harness-tmp-*"))
+
+
+@pytest.mark.parametrize("cls", METHODS)
+def test_reads_no_reference_and_needs_two_images(cls):
+    for name in cls.presets:
+        assert cls.reference_needs(cls.resolve(name)) == frozenset()
+    assert cls.min_images == 2
 
 
 # --------------------------------------------------------------------------------------------------
@@ -151,7 +202,7 @@ def test_featureless_images_give_empty_result_not_exception(cls):
 @pytest.mark.parametrize("cls", METHODS)
 def test_fern_registers_all_with_small_rotation_error(cls):
     scene = load_llff(require_data("nerf_llff_data/fern"))
-    result = cls(dict(cls.presets["default"]), "cpu", 0).run(scene, None)
+    result = run_on_scene(cls.create("default"), scene)
     assert result.registered.sum() == 20
     err = evaluate_poses(result.world_from_cam, scene.world_from_cam, result.registered)
     # The reference is itself COLMAP (full resolution), so agreement is limited by that, not by exactness.
@@ -164,7 +215,7 @@ def test_fern_registers_all_with_small_rotation_error(cls):
 @pytest.mark.parametrize("cls", METHODS)
 def test_fountain_metric_ate_few_millimetres(cls):
     scene = load_strecha(require_data("strecha/fountain-P11"))
-    result = cls(dict(cls.presets["default"]), "cpu", 0).run(scene, None)
+    result = run_on_scene(cls.create("default"), scene)
     assert result.registered.sum() == 11
     err = evaluate_poses(result.world_from_cam, scene.world_from_cam, result.registered)
     assert err["ate_rmse"] < 0.01, err  # metres; the camera centres span about 10 m
