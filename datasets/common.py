@@ -80,46 +80,47 @@ def read_numbers(path: Path, what: str) -> np.ndarray:
 ROTATION_ATOL = 1e-3
 
 
-def _rows(values: np.ndarray, bad: np.ndarray, where, row_label: str | None) -> tuple[str, np.ndarray, np.ndarray]:
-    """(message prefix naming the first bad row, that row's values, its bad mask); the whole array without rows."""
+def _rows(bad: np.ndarray, where: str | Path, row_label: str | None) -> tuple[str, int | None]:
+    """(message prefix naming the first bad row, its index); (where, None) without rows."""
     if row_label is None:
-        return f"{where}", values, bad
+        return f"{where}", None
     rows = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
     first = int(rows[0])
     more = f" (and {len(rows) - 1} more {row_label}s)" if len(rows) > 1 else ""
-    return f"{where}: {row_label} {first}{more}", values[first], bad[first]
+    return f"{where}: {row_label} {first}{more}", first
 
 
-def _at(bad: np.ndarray) -> str:
-    """' at index i' / ' at index [i, j]' of the first True in `bad` ('' for a scalar)."""
+def _first_bad(values: np.ndarray, bad: np.ndarray, where: str | Path, row_label: str | None) -> tuple[str, float, str]:
+    """(message prefix, the first bad value, ' at index [i, j]' within its row, '' for a scalar)."""
+    prefix, row = _rows(bad, where, row_label)
+    if row is not None:
+        values, bad = values[row], bad[row]
     if bad.ndim == 0:
-        return ""
-    index = [int(i) for i in np.argwhere(bad)[0]]
-    return f" at index {index[0]}" if len(index) == 1 else f" at index {index}"
+        return prefix, float(values), ""
+    index = tuple(int(i) for i in np.argwhere(bad)[0])
+    return prefix, float(values[index]), f" at index {index[0]}" if len(index) == 1 else f" at index {list(index)}"
 
 
-def check_finite(where, values, what: str, row_label: str | None = None) -> None:
+def check_finite(where: str | Path, values, what: str, row_label: str | None = None) -> None:
     """HarnessError "<where>[: <row_label> r]: <what> has nan at index [i, j]" if any entry is nan or inf."""
     values = np.asarray(values, dtype=np.float64)
     bad = ~np.isfinite(values)
     if bad.any():
-        prefix, row, row_bad = _rows(values, bad, where, row_label)
-        first = row[tuple(np.argwhere(row_bad)[0])] if row_bad.ndim else row
-        raise HarnessError(f"{prefix}: {what} has {first:g}{_at(row_bad)}")
+        prefix, value, at = _first_bad(values, bad, where, row_label)
+        raise HarnessError(f"{prefix}: {what} has {value:g}{at}")
 
 
-def check_positive(where, values, what: str, row_label: str | None = None) -> None:
+def check_positive(where: str | Path, values, what: str, row_label: str | None = None) -> None:
     """Finite and > 0 (sizes, focal lengths, depths); HarnessError naming the first value that is not."""
     check_finite(where, values, what, row_label)
     values = np.asarray(values, dtype=np.float64)
     bad = ~(values > 0)
     if bad.any():
-        prefix, row, row_bad = _rows(values, bad, where, row_label)
-        first = row[tuple(np.argwhere(row_bad)[0])] if row_bad.ndim else row
-        raise HarnessError(f"{prefix}: {what} must be positive, got {first:g}{_at(row_bad)}")
+        prefix, value, at = _first_bad(values, bad, where, row_label)
+        raise HarnessError(f"{prefix}: {what} must be positive, got {value:g}{at}")
 
 
-def check_rotation(where, R, what: str = "rotation", row_label: str | None = None,
+def check_rotation(where: str | Path, R, what: str = "rotation", row_label: str | None = None,
                    atol: float = ROTATION_ATOL) -> None:
     """R (3, 3), or (N, 3, 3) with row_label, must be finite, orthonormal and of determinant +1 to `atol`.
 
@@ -132,13 +133,13 @@ def check_rotation(where, R, what: str = "rotation", row_label: str | None = Non
     orthogonality = np.abs(np.swapaxes(stack, -1, -2) @ stack - np.eye(3)).max(axis=(1, 2))
     bad = (np.abs(det - 1.0) > atol) | (orthogonality > atol)
     if bad.any():
-        prefix, _, _ = _rows(stack, bad, where, row_label)
+        prefix, _ = _rows(bad, where, row_label)
         k = int(np.flatnonzero(bad)[0])
         raise HarnessError(f"{prefix}: {what} is not a rotation matrix (det {det[k]:.6g}, max |R^T R - I| "
                            f"{orthogonality[k]:.3g}; tolerance {atol:g})")
 
 
-def check_intrinsics(where, K, what: str = "K", row_label: str | None = None) -> None:
+def check_intrinsics(where: str | Path, K, what: str = "K", row_label: str | None = None) -> None:
     """K (3, 3), or (N, 3, 3) with row_label: finite, focal lengths fx = K[0, 0], fy = K[1, 1] > 0, last row 0 0 1.
 
     Together these make K invertible: an all-zero calibration is refused here, naming its file, instead of as
@@ -151,7 +152,7 @@ def check_intrinsics(where, K, what: str = "K", row_label: str | None = None) ->
     last_row_bad = np.abs(stack[:, 2] - (0.0, 0.0, 1.0)).max(axis=1) > 1e-9
     bad = ~(focal > 0).all(axis=1) | last_row_bad
     if bad.any():
-        prefix, _, _ = _rows(stack, bad, where, row_label)
+        prefix, _ = _rows(bad, where, row_label)
         k = int(np.flatnonzero(bad)[0])
         if last_row_bad[k]:
             problem = f"last row must be 0 0 1, got {' '.join(f'{v:g}' for v in stack[k, 2])}"
@@ -160,7 +161,7 @@ def check_intrinsics(where, K, what: str = "K", row_label: str | None = None) ->
         raise HarnessError(f"{prefix}: {what} is not a camera matrix ({problem})")
 
 
-def check_scene(where, scene: Scene) -> Scene:
+def check_scene(where: str | Path, scene: Scene) -> Scene:
     """The last check of every loader, on what it built: at least one image, none empty, a valid K for each.
 
     Fewer than the two images most methods need is the runner's business (`Method.min_images`), not the loader's.
