@@ -5,8 +5,6 @@ Errors caused by the user's input print one line (`error: ...`) and exit with st
 
 from __future__ import annotations
 
-import functools
-import signal
 import shutil
 import subprocess
 import sys
@@ -14,44 +12,10 @@ from pathlib import Path
 
 import click
 
+from harness.app.cli_common import check_datasets_package as _check_datasets_package
+from harness.app.cli_common import console as _console
+from harness.app.cli_common import user_errors
 from harness.core.errors import HarnessError
-
-
-def _console():
-    from rich.console import Console
-
-    return Console(stderr=True)
-
-
-def user_errors(fn):
-    """Turn HarnessError (and Ctrl-C) into one line and an exit status, unless --debug."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        ctx = click.get_current_context()
-        debug = (ctx.find_root().params or {}).get("debug", False)
-        try:
-            return fn(*args, **kwargs)
-        except HarnessError as exc:
-            if debug:
-                raise
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(2)
-        except KeyboardInterrupt as exc:
-            signum = getattr(exc, "signum", signal.SIGINT)
-            if getattr(exc, "written", False):
-                click.echo("interrupted: results written with status 'interrupted'", err=True)
-            else:
-                click.echo("interrupted: nothing was written", err=True)
-            sys.exit(128 + int(signum))
-
-    return wrapper
-
-
-def _check_datasets_package() -> None:
-    from harness.app.compat import check_datasets_package
-
-    check_datasets_package()
 
 
 def _version() -> str:

@@ -1,0 +1,1 @@
+"""`harness` subcommands beyond run/bench/compare/list/options/view/train, one module each (see cli_common)."""
