@@ -24,7 +24,9 @@ class ProbeLike(Protocol):
 
     def flow(self, i: int, j: int, flow: np.ndarray) -> None: ...
     def relative_pose(self, i: int, j: int, est_i_from_j: np.ndarray | None) -> None: ...
-    def poses(self, world_from_cam: np.ndarray, registered: np.ndarray, protocol: str = "ate") -> None: ...
+    def poses(self, world_from_cam: np.ndarray, registered: np.ndarray, step: int | None = None,
+              protocol: str = "ate") -> None: ...
+    def evaluate(self, name: str, fn) -> None: ...
 
 
 class NullProbe:
@@ -38,5 +40,9 @@ class NullProbe:
     def relative_pose(self, i: int, j: int, est_i_from_j: np.ndarray | None) -> None:
         pass
 
-    def poses(self, world_from_cam: np.ndarray, registered: np.ndarray, protocol: str = "ate") -> None:
+    def poses(self, world_from_cam: np.ndarray, registered: np.ndarray, step: int | None = None,
+              protocol: str = "ate") -> None:
+        pass
+
+    def evaluate(self, name: str, fn) -> None:
         pass

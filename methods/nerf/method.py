@@ -253,7 +253,7 @@ class NerfBase(Method):
                 K_out[:, 0, 0] *= f_scale
                 K_out[:, 1, 1] *= f_scale
                 stats["focal_scale"] = f_scale
-            if holdout.any() and probe.active:  # NullProbe has no `evaluate` yet
+            if holdout.any():  # scored by the runner's probe (a NullProbe skips it)
                 probe.evaluate("psnr_test", lambda reference: self._psnr_test(
                     trainer, reference.world_from_cam, est, train, holdout, norm_from_world, s))
             return MethodResult(est, train.copy(), K=K_out, stats=stats, time_s=timer.times)
@@ -364,8 +364,7 @@ class NerfBase(Method):
         def log_poses(step: int) -> None:
             recorder.set_step(step)
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
-            if probe.active:  # harness.core.probe.NullProbe has no `step` argument yet
-                probe.poses(est, train, step=step, protocol="barf")
+            probe.poses(est, train, step=step, protocol="barf")
             recorder.log_cameras(est, inputs.K, sizes, train)
 
         progress = Progress(TextColumn("[bold]" + self.name), BarColumn(), MofNCompleteColumn(),
