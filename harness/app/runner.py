@@ -69,6 +69,7 @@ class RunRequest:
     overlay: bool = False  # benches: namespace 2D/metric entities by method so runs overlay in one viewer
     debug: bool = False
     force: bool = False  # overwrite files that exist (else refused before the run)
+    method_class: type | None = None  # a Method class not in the registry (external poses: `harness score`)
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -97,7 +98,10 @@ class Prepared:
 
     @property
     def paths(self) -> dict[str, Path]:
-        return {ext: self.run_dir / f"{self.run_id}.{ext}" for ext in ("rrd", "json", "npz")}
+        """The run's files: .rrd, .json, .npz, and the folder of the method's artifacts."""
+        out = {ext: self.run_dir / f"{self.run_id}.{ext}" for ext in ("rrd", "json", "npz")}
+        out["files"] = self.run_dir / f"{self.run_id}.files"
+        return out
 
 
 def resolve_device(device: str) -> str:
@@ -188,10 +192,11 @@ def prepare(req: RunRequest, _stage: str = "") -> Prepared:
     """Resolve and check everything that can fail on user input; writes nothing. Raises HarnessError."""
     where = f"{_stage}: " if _stage else ""
     seed = check_seed(req.seed)
-    spec = registry.get_method_spec(req.method)
+    if req.method_class is None:
+        registry.get_method_spec(req.method)  # unknown names fail before the dataset is looked for
     method_over, dataset_over, init_over = split_overrides(req.overrides)
     resolved = registry.resolve_dataset(req.dataset, req.data_root)  # checks the folder before importing anything
-    method_cls = registry.import_target(spec.target)
+    method_cls = req.method_class or registry.method_class(req.method)
     try:
         options = method_cls.resolve(req.preset, method_over)
     except HarnessError as exc:
@@ -203,7 +208,7 @@ def prepare(req: RunRequest, _stage: str = "") -> Prepared:
     init_stage, init_file = _prepare_init(req, method_cls, options, dataset_over, init_over)
     key = run_key(req.method, req.preset, options, resolved, dataset_options, seed, init_stage or init_file)
     run_id = req.run_id or f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')}-s{seed}-{key[:8]}"
-    run_dir = Path(req.out_dir) / safe_name(req.dataset) / req.method
+    run_dir = Path(req.out_dir) / safe_name(req.dataset) / safe_name(req.method)
     prepared = Prepared(req, method_cls, options, resolved, dataset_options, key, run_dir, run_id, init_stage,
                         init_file)
     _check_output_dir(Path(req.out_dir))
@@ -397,10 +402,16 @@ def _run(prepared: Prepared) -> dict:
             arrays["ref_world_from_cam"] = scene.world_from_cam
         if result.points is not None:
             arrays["points"] = np.asarray(result.points, dtype=np.float64)
+            if result.point_colors is not None:
+                arrays["point_colors"] = np.asarray(result.point_colors, dtype=np.uint8)
+        if result.tracks is not None:
+            arrays["tracks"] = np.asarray(result.tracks, dtype=np.float64).reshape(-1, 4)
+        if result.artifacts:
+            results["files"] = str(paths["files"])
         results["time_s"]["total"] = time.perf_counter() - t_start
         recorder.log_result_summary({"status": results["status"], "n_registered": results["n_registered"],
                                      **{k: v for k, v in results["metrics"].items() if v is not None}})
-        _write_outputs(prepared, results, arrays, recorder)
+        _write_outputs(prepared, results, arrays, recorder, result.artifacts)
     except KeyboardInterrupt as exc:  # a second signal while scoring or writing: nothing half-written stays
         _close_quietly(recorder)
         _remove_run_files(prepared)
@@ -446,12 +457,20 @@ def _jsonable(obj):
     return obj
 
 
-def _write_outputs(prepared: Prepared, results: dict, arrays: dict, recorder) -> None:
-    """npz, then the closed .rrd, then the JSON (last: a JSON means the run's files are complete). A failed write
-    removes this run's files and raises one line naming the file."""
+def _write_outputs(prepared: Prepared, results: dict, arrays: dict, recorder, artifacts: dict[str, bytes]) -> None:
+    """Artifacts, the npz, then the closed .rrd, then the JSON (last: a JSON means the run's files are complete).
+    A failed write removes this run's files and raises one line naming the file."""
+    from harness.core.atomic import atomic_write_bytes
+
     paths = prepared.paths
-    current = paths["npz"]
+    current = paths["files"]
     try:
+        for name, data in artifacts.items():
+            current = paths["files"] / name
+            if Path(name).is_absolute() or ".." in Path(name).parts:
+                raise OSError(f"artifact name {name!r} leaves the run folder")
+            atomic_write_bytes(current, data)
+        current = paths["npz"]
         atomic_write_npz(paths["npz"], **arrays)
         current = paths["rrd"]
         recorder.close()
@@ -480,7 +499,10 @@ def _close_quietly(recorder) -> None:
 def _remove_run_files(prepared: Prepared) -> None:
     for path in prepared.paths.values():
         try:
-            path.unlink()
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink()
         except FileNotFoundError:
             pass
         except OSError:

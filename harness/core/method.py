@@ -40,8 +40,13 @@ class MethodResult:
     registered:     (N,) bool, True where the method produced a pose.
     K:              optional (N, 3, 3) intrinsics the method estimated or refined (None: used the scene's).
     points:         optional (M, 3) sparse 3D points in the method's frame; point_colors (M, 3) uint8.
+    tracks:         optional 2D observations of the points: (T, 4) float64 rows (point index, image index, u, v)
+                    in pixels of the scene's images (for COLMAP export and point colours).
     stats:          method-specific scalars for the results JSON (e.g. mean_reproj_error_px).
     time_s:         seconds per stage (e.g. {"features": 1.2, "mapping": 3.4}); the runner adds total.
+    artifacts:      optional files the method made that are worth keeping with the run ({relative name: bytes},
+                    e.g. COLMAP's own model as cameras.txt/images.txt/points3D.txt); the runner writes them to
+                    `<run_id>.files/` beside the JSON.
     """
 
     world_from_cam: np.ndarray
@@ -49,8 +54,10 @@ class MethodResult:
     K: np.ndarray | None = None
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
+    tracks: np.ndarray | None = None
     stats: dict[str, float] = field(default_factory=dict)
     time_s: dict[str, float] = field(default_factory=dict)
+    artifacts: dict[str, bytes] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.world_from_cam = np.asarray(self.world_from_cam, dtype=np.float64)
