@@ -273,3 +273,16 @@ def test_repair_rrd_refuses_missing_and_garbage_input(tmp_path):
     with pytest.raises(HarnessError):
         repair_rrd(empty, tmp_path / "out.rrd")
     assert not (tmp_path / "out.rrd").exists()
+
+
+def test_stale_temporary_folders_are_swept(tmp_path):
+    from harness.core.tempdirs import PREFIX, run_tempdir, sweep_stale
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = tmp_path / f"{PREFIX}colmap-{dead}-123456"  # an all-digit random part must not be taken as the pid
+    stale.mkdir()
+    with run_tempdir("colmap", root=tmp_path) as live:
+        removed = sweep_stale(tmp_path)
+        assert removed == [stale] and live.is_dir()
+    assert not live.exists() and list(tmp_path.iterdir()) == []

@@ -42,9 +42,9 @@ def sweep_stale(root: str | os.PathLike | None = None) -> list[Path]:
     removed = []
     base = Path(root or tempfile.gettempdir())
     for path in base.glob(f"{PREFIX}*"):
-        parts = path.name[len(PREFIX):].split("-")
-        pids = [p for p in parts if p.isdigit()]
-        if path.is_dir() and pids and not _pid_alive(int(pids[-1])):
+        # <tag>-<pid>-<mkdtemp's random part, which has no '-'>: the pid is the second field from the right
+        parts = path.name[len(PREFIX):].rsplit("-", 2)
+        if len(parts) == 3 and parts[1].isdigit() and path.is_dir() and not _pid_alive(int(parts[1])):
             shutil.rmtree(path, ignore_errors=True)
             removed.append(path)
     return removed
