@@ -419,6 +419,20 @@ class Recorder:
         else:
             self._stream.log(f"{base}/trajectory", rr.Clear(recursive=False))
 
+    def log_comparison(self, scene: Any, result: Any) -> None:
+        """The final estimate (a MethodResult) Sim(3)-aligned onto the scene's reference cameras, at
+        `world/<method>/aligned`, so it overlays `world/gt`. Needs at least 3 registered images."""
+        if self._stream is None or result.registered.sum() < 3:
+            return
+        from harness.core.geometry import apply_sim3_to_poses
+        from harness.core.metrics import align_sim3
+
+        R, t, s = align_sim3(result.world_from_cam, scene.world_from_cam, result.registered)
+        aligned = apply_sim3_to_poses(result.world_from_cam, R, t, s)
+        sizes = [scene.image_size(i) for i in range(scene.n_images)]
+        K = result.K if result.K is not None else scene.K
+        self.log_cameras(aligned, K, sizes, result.registered, name="aligned")
+
     def log_points(self, points: np.ndarray, colors: np.ndarray | None = None, name: str = "points") -> None:
         """Log 3D points (M, 3) with optional (M, 3) uint8 RGB colours at `world/<method>/<name>`, current time."""
         if self._stream is None:

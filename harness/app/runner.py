@@ -437,7 +437,7 @@ def _score(results: dict, scene, result: MethodResult, recorder, method: str) ->
     metrics = evaluate_poses(result.world_from_cam, reference, result.registered)
     results["metrics"] = _jsonable(metrics)
     if reference is not None:
-        _log_aligned(recorder, scene, result)
+        recorder.log_comparison(scene, result)
 
 
 def _jsonable(obj):
@@ -507,17 +507,3 @@ def _remove_run_files(prepared: Prepared) -> None:
             pass
         except OSError:
             pass
-
-
-def _log_aligned(recorder, scene, result: MethodResult) -> None:
-    """Log the final estimate Sim(3)-aligned to the reference, so it overlays the reference cameras."""
-    from harness.core.geometry import apply_sim3_to_poses
-    from harness.core.metrics import align_sim3
-
-    if result.registered.sum() < 3:
-        return
-    R, t, s = align_sim3(result.world_from_cam, scene.world_from_cam, result.registered)
-    aligned = apply_sim3_to_poses(result.world_from_cam, R, t, s)
-    sizes = [scene.image_size(i) for i in range(scene.n_images)]
-    K = result.K if result.K is not None else scene.K
-    recorder.log_cameras(aligned, K, sizes, result.registered, name="aligned")
