@@ -117,7 +117,6 @@ def test_two_view_fit_and_epipolar_support_on_exact_and_random_flow():
     K = np.array([[140.0, 0, 79.5], [0, 140.0, 59.5], [0, 0, 1]])
     i_from_j = make_pose(so3_exp(np.array([0.01, -0.03, 0.02])), np.array([0.3, 0.05, 0.1]))
     flow = _rigid_flow(K, w, h, i_from_j)
-    cv2.setRNGSeed(0)
     est, n_inliers, inliers, support = relative_pose_from_flow(flow, K, K, scale="unit")
     assert n_inliers > 100 and inliers.shape == (n_inliers, 4)
     assert np.degrees(rotation_angle_between(est[None, :3, :3], i_from_j[None, :3, :3]))[0] < 0.1
@@ -125,7 +124,6 @@ def test_two_view_fit_and_epipolar_support_on_exact_and_random_flow():
     assert np.degrees(np.arccos(np.clip(est[:3, 3] @ direction, -1, 1))) < 1.0
     assert support > 0.95
     noise = np.random.default_rng(1).uniform(-30, 30, flow.shape).astype(np.float32)
-    cv2.setRNGSeed(0)
     scores = EpipolarSupportCheck()([(0, 1), (0, 1)], [flow, noise], np.stack([K, K]))
     assert scores.shape == (2,) and scores[0] == pytest.approx(support) and scores[1] < 0.5
 

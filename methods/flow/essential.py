@@ -18,6 +18,7 @@ by one of:
            it is not metric, and the run's metrics align with Sim(3) anyway.
   "unit":  every step has length 1 (honest but wrong for uneven spacing; the graph then weights all edges alike).
 Pairs with too few inliers or no valid decomposition fail (NaN); the chain steps over them with the identity.
+The run is deterministic and the seed changes nothing: OpenCV's RANSAC and MAGSAC seed their own generator per call.
 Graph edge check (ChainOptions min_support): the epipolar support of each pair's flow under the same two-view fit that
 gave its pose (methods.flow.twoview.epipolar_support, measured during the estimate and read back by
 methods.flow.chain.support_from_estimate), so no second RANSAC runs.
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from harness.core.method import Method, MethodResult, StageTimer
@@ -79,7 +79,6 @@ class FlowEssential(Method):
         probe = probe or NullProbe()
         opts = self.options
         timer = StageTimer()
-        cv2.setRNGSeed(self.seed)
 
         def estimate(pairs, flows) -> PairEstimate:
             rel = np.full((len(pairs), 4, 4), np.nan)

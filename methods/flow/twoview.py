@@ -66,7 +66,8 @@ def relative_pose_from_flow(
     (units of the median scene depth seen by camera i); "unit": length 1.
     Returns (i_from_j, n_inliers, inlier correspondences (M, 4) as [u_i, v_i, u_j, v_j], support: the fraction of
     all sampled correspondences within SUPPORT_BAND_THRESHOLDS x threshold_px of their epipolar lines,
-    `epipolar_support`). Deterministic after cv2.setRNGSeed.
+    `epipolar_support`). Deterministic: OpenCV's RANSAC and MAGSAC seed their own generator on every call
+    (cv2.setRNGSeed does not reach them), so a pair's fit depends on its flow alone.
     """
     fail = np.full((4, 4), np.nan), 0, np.zeros((0, 4)), 0.0
     uv_i, uv_j = flow_correspondences(flow, step=grid_step)
@@ -112,8 +113,8 @@ class EpipolarSupportCheck:
     Fits the best rigid motion to the pair's flow (`relative_pose_from_flow` with these parameters, unit-length
     translation) and returns the fraction of the flow's correspondences within the support band of its epipolar
     lines; 0 where no fit exists. It judges the flow, not the estimator's pose: a pair whose flow failed (periodic
-    texture, displacement too large for DIS) scores low whatever an estimator would make of it. Deterministic after
-    cv2.setRNGSeed.
+    texture, displacement too large for DIS) scores low whatever an estimator would make of it. Deterministic (see
+    `relative_pose_from_flow`).
     """
 
     grid_step: int = 6
