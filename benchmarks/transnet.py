@@ -1,10 +1,11 @@
 """Benchmark of transnet and flow-essential (prints tables; not a test).
 
-    .venv/bin/python -m methods.transnet.bench [--checkpoint PATH] [--seeds 0,1] [--views 20] [--size 320x240]
+    .venv/bin/python benchmarks/transnet.py [--checkpoint PATH] [--seeds 0,1] [--views 20] [--size 320x240]
 
 1. Held-out synthetic sequences (seeds 95000+, disjoint from training's 10000+ and validation's 90000+), both methods x
    chain=sequential/graph: ATE (Sim(3)-aligned, relative to the trajectory spread), per-pair relative rotation error
-   and translation-direction error, flow EPE, and network time per pair (CPU, excluding flow).
+   and translation-direction error and flow EPE (from the runner's probe, harness.app.evaluation.RunProbe, as in a
+   `harness run`), and network time per pair (CPU, excluding flow).
 2. fern (if the data root has it): the seed's validation metrics (methods/transnet/seed_metrics.py) for transnet,
    flow-essential and the do-nothing baseline (identity rotation, zero translation).
 Timings on a shared CPU are inflated; compare them only side by side.
@@ -21,9 +22,12 @@ import numpy as np
 
 def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple[int, int], kinds: list[str],
                     methods: tuple[str, ...] = ("transnet", "flow-essential"), extra: dict | None = None):
-    from harness.core.metrics import evaluate_poses
-    from harness.app.recording import Recorder
+    """One row per (scene, method, chain); `extra`: method options for both methods (on top of the default preset)."""
+    from harness.app.evaluation import RunProbe
     from harness.app.registry import load_scene
+    from harness.core.method import run_on_scene
+    from harness.core.metrics import evaluate_poses
+    from harness.core.recorder import NullRecorder
     from methods.flow.essential import FlowEssential
     from methods.transnet.method import TransNet
 
@@ -37,30 +41,33 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
                 if name not in methods:
                     continue
                 for chain in ("sequential", "graph"):
-                    cfg = {"chain": chain, **(extra or {})}
+                    options = {"chain": chain, **(extra or {})}
                     if name == "transnet" and checkpoint:
-                        cfg["checkpoint"] = checkpoint
-                    res = cls(cfg, "cpu", 0).run(scene, Recorder(None, method=name))
+                        options["checkpoint"] = checkpoint
+                    _, reference = scene.split()
+                    probe = RunProbe(reference, scene.K, [scene.image_size(k) for k in range(scene.n_images)],
+                                     NullRecorder(name))
+                    res = run_on_scene(cls.create("default", **options), scene, probe=probe)
+                    evaluation = probe.summary()
                     m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
                     rows.append({"scene": f"{kind}-{seed}", "method": name, "chain": chain,
                                  "ate_rel": m["ate_rel"], "ate_rmse": m["ate_rmse"], "rot_err_deg": m["rot_err_deg"],
-                                 "pair_rot_deg": res.stats.get("pair_rot_err_deg_median_consecutive"),
-                                 "pair_tdir_deg": res.stats.get("pair_tdir_err_deg_median_consecutive"),
-                                 "epe_px": res.stats.get("flow_epe_mean_px"),
+                                 "pair_rot_deg": evaluation.get("pair_rot_err_deg_median_consecutive"),
+                                 "pair_tdir_deg": evaluation.get("pair_tdir_err_deg_median_consecutive"),
+                                 "epe_px": evaluation.get("flow_epe_mean_px"),
                                  "net_ms_per_pair": res.stats.get("net_ms_per_pair"),
                                  "net_cpu_ms_per_pair": res.stats.get("net_cpu_ms_per_pair"),
                                  "pose_s": res.time_s.get("pose"), "n_pairs": res.stats.get("n_pairs"),
-                                 "n_loop_edges": res.stats.get("n_loop_edges"),
-                                 "loop_rot_err_deg_max": res.stats.get("loop_rot_err_deg_max")})
+                                 "n_loop_edges": res.stats.get("n_loop_edges")})
                     print(json.dumps(rows[-1]), flush=True)
     return rows
 
 
 def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
-    from harness.core.errors import HarnessError
     from harness.app.registry import load_scene
+    from harness.core.errors import HarnessError
     from methods.flow.dense import dense_flow, flow_config
-    from methods.flow.essential import relative_pose_from_flow
+    from methods.flow.twoview import relative_pose_from_flow
     from methods.transnet.method import DEFAULT_CHECKPOINT, predict_relative_poses
     from methods.transnet.seed_metrics import (fit_translation_scale, nerf_llff_normalised_poses, seed_losses,
                                                seed_normalised_poses, seed_pair_targets)
@@ -145,7 +152,7 @@ def main() -> None:
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--skip-fern", action="store_true")
     ap.add_argument("--json", default="")
-    ap.add_argument("--config", default="{}", help='extra method config for both methods, JSON, e.g. {"window": 6}')
+    ap.add_argument("--config", default="{}", help='extra method options for both methods, JSON, e.g. {"window": 6}')
     args = ap.parse_args()
     t0 = time.perf_counter()
     size = tuple(int(x) for x in args.size.split("x"))
