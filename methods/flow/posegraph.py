@@ -7,7 +7,7 @@ Pure numpy/scipy, no I/O. Conventions:
   so `world_from_cam[j] = world_from_cam[i] @ i_from_j`; its rotation is `R_ij = R_i^T R_j` and its translation
   `t_ij = R_i^T (c_j - c_i)` (the centre of j in camera i's frame).
 - Translations are taken as given (with their magnitudes); a method whose relative translations are only known up to
-  scale must give them a scale first (see methods/flow_essential.py and methods/transnet/method.py).
+  scale must give them a scale first (see methods/flow/essential.py and methods/transnet/method.py).
 
 The graph solve is the usual two-step global approach (as in GLOMAP/Theia): robust rotation averaging (linear chordal
 initialisation, then Gauss-Newton on the geodesic residuals with Cauchy IRLS weights), and then a linear least-squares
