@@ -165,7 +165,8 @@ class SfM(Method):
             rec.log_text(f"sfm: unregistered images: {unreg}")
         rec.log_cameras(world_from_cam, inputs.K, inputs.sizes(), r.registered)
         rec.log_points(pts, cols)
-        return MethodResult(world_from_cam, r.registered, None, pts, cols, stats, dict(timer.times))
+        return MethodResult(world_from_cam, r.registered, points=pts, point_colors=cols, stats=stats,
+                            time_s=dict(timer.times))
 
     def _log_matches(self, inputs, corr, rec) -> None:
         """The `n_log_pairs` pairs with most inliers: raw matches and RANSAC inliers (methods.sfm.visual)."""
