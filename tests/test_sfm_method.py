@@ -79,6 +79,46 @@ def test_sfm_same_seed_same_numbers(preset):
     assert np.array_equal(a.world_from_cam[a.registered], b.world_from_cam[b.registered])
 
 
+@pytest.mark.parametrize("preset", ["default", "seed"])
+def test_sfm_different_seeds_different_numbers(preset):
+    # OpenCV's RANSAC / USAC ignore cv2.setRNGSeed; the seed reaches them through the order of the matches, so
+    # a bench over seeds has a spread (both seeds still reconstruct the scene)
+    scene = _matches_scene(noise=0.5, outlier_frac=0.2, seed=2)
+    a = run_on_scene(SfM.create(preset, seed=3), scene)
+    b = run_on_scene(SfM.create(preset, seed=4), scene)
+    assert a.registered.all() and b.registered.all()
+    assert not np.array_equal(a.world_from_cam, b.world_from_cam)
+    for res in (a, b):
+        assert evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)["ate_rel"] < 0.01
+
+
+def test_cv2_estimators_follow_the_seed():
+    """Each cv2 robust call sees the matches in a seeded order: same seed, same mask; another seed, other samples."""
+    from methods.sfm.features import essential_cv2, seeded_order
+    from methods.sfm.pnp import pnp_ransac_cv2
+
+    scene = _matches_scene(n_views=2, noise=0.5, outlier_frac=0.3, seed=5)
+    m = scene.matches[(0, 1)]
+    K = scene.K[0]
+    runs = {s: essential_cv2(m.uv_i, m.uv_j, K, K, "usac_magsac", 1.0, 0.999, seeded_order(s, (0, 1), len(m.uv_i)))
+            for s in (0, 1)}
+    again = essential_cv2(m.uv_i, m.uv_j, K, K, "usac_magsac", 1.0, 0.999, seeded_order(0, (0, 1), len(m.uv_i)))
+    assert np.array_equal(runs[0][0], again[0]) and np.array_equal(runs[0][1], again[1])
+    assert not np.array_equal(runs[0][0], runs[1][0])
+    assert np.array_equal(seeded_order(7, (2, 3), 50), seeded_order(7, (2, 3), 50))
+    assert not np.array_equal(seeded_order(7, (2, 3), 50), seeded_order(7, (3, 2), 50))
+    # PnP: the mask is returned in the caller's order whatever order cv2 saw
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (200, 3))
+    T_true = invert_pose(scene.world_from_cam[1])
+    uv, _ = project(K, T_true, X)
+    uv[:40] = rng.uniform([0, 0], [640, 480], (40, 2))
+    for order in (None, rng.permutation(200)):
+        T, inl = pnp_ransac_cv2(X, uv, K, 2.0, order=order)
+        assert not inl[:40].any() and inl[40:].all()
+        assert np.abs(T - T_true).max() < 1e-6
+
+
 def test_sfm_unregistrable_view_is_reported_not_raised():
     scene = _matches_scene(n_views=5, isolated_view=True)
     res = run_on_scene(SfM.create("default"), scene)

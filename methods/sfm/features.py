@@ -175,27 +175,49 @@ def correspondences_from_given_matches(matches: dict, n_images: int) -> tuple[Co
 # Geometric verification
 
 
-def _essential_cv2(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
-                   threshold_px: float, confidence: float) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """cv2.findEssentialMat on K-normalised coordinates: (E (3, 3) or None, inlier mask or None)."""
+def seeded_order(seed: int, key: tuple[int, ...], n: int) -> np.ndarray:
+    """A permutation of range(n) drawn from (seed, *key).
+
+    OpenCV's robust estimators (USAC, and the classic RANSAC of findEssentialMat and solvePnPRansac) draw their
+    samples from generators with a fixed seed that cv2.setRNGSeed does not reach, so every seed gave the same
+    numbers. Handing them the correspondences in a seeded order makes their samples depend on the seed; the key
+    (the image pair, the image) ties the order to the data, not to the call order, so threads do not change it.
+    """
+    return np.random.default_rng([int(seed) % 2**32, *map(int, key)]).permutation(n)
+
+
+def essential_cv2(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
+                  threshold_px: float, confidence: float, order: np.ndarray | None = None,
+                  max_iters: int = 10000) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """cv2.findEssentialMat on K-normalised coordinates: (E (3, 3) or None, inlier mask (M,) bool or None).
+
+    estimator "usac_magsac" (USAC_MAGSAC) or "ransac_e" (cv2.RANSAC); `order` (a permutation of the M matches,
+    `seeded_order`) is the order the estimator sees them in; the mask comes back in the callers' order."""
     import cv2
 
-    xi = normalised_coords(uv_i, K_i)
-    xj = normalised_coords(uv_j, K_j)
+    order = np.arange(len(uv_i)) if order is None else np.asarray(order)
+    xi = normalised_coords(uv_i, K_i)[order]
+    xj = normalised_coords(uv_j, K_j)[order]
     f = 0.5 * (K_i[0, 0] + K_i[1, 1] + K_j[0, 0] + K_j[1, 1]) / 2.0
     method = cv2.USAC_MAGSAC if estimator == "usac_magsac" else cv2.RANSAC
     E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=method, prob=confidence,
-                                   threshold=threshold_px / f, maxIters=10000)
-    return (None, None) if E is None or mask is None else (E[:3], mask)
+                                   threshold=threshold_px / f, maxIters=max_iters)
+    if E is None or mask is None:
+        return None, None
+    inliers = np.zeros(len(order), bool)
+    inliers[order] = mask.ravel().astype(bool)
+    return E[:3], inliers
 
 
 def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
                 threshold_px: float, rng: np.random.Generator, confidence: float = 0.999,
-                max_h_ratio: float = 0.9, essential: tuple | None = None) -> tuple[np.ndarray, str, np.ndarray | None, float]:
+                max_h_ratio: float = 0.9, essential: tuple | None = None,
+                order: np.ndarray | None = None) -> tuple[np.ndarray, str, np.ndarray | None, float]:
     """Inliers (M,) of the matches under two-view geometry, the pair kind and F (pixel F, or None).
 
-    estimator: "ransac_f" (own normalised 8-point RANSAC, Sampson distance, seed path) or "usac_magsac"
-    (cv2.findEssentialMat with USAC_MAGSAC on K-normalised coordinates, 5-point solver).
+    estimator: "ransac_f" (own normalised 8-point RANSAC, Sampson distance, seed path), "usac_magsac" or
+    "ransac_e" (cv2.findEssentialMat with USAC_MAGSAC or RANSAC on K-normalised coordinates, 5-point solver; the
+    matches in `order`, see `seeded_order`). `essential`: (E, mask) found beforehand (verify_all's threads).
     """
     m = len(uv_i)
     if m < 8:
@@ -206,11 +228,10 @@ def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
         except DegenerateError:
             return np.zeros(m, bool), "failed", None, 0.0
     elif estimator in ("usac_magsac", "ransac_e"):
-        E, mask = essential if essential is not None else _essential_cv2(
-            uv_i, uv_j, K_i, K_j, estimator, threshold_px, confidence)
+        E, inl = essential if essential is not None else essential_cv2(
+            uv_i, uv_j, K_i, K_j, estimator, threshold_px, confidence, order)
         if E is None:
             return np.zeros(m, bool), "failed", None, 0.0
-        inl = mask.ravel().astype(bool)
         F = np.linalg.inv(K_j).T @ E @ np.linalg.inv(K_i)
     else:
         raise ValueError(f"unknown verification estimator {estimator!r}")
@@ -222,26 +243,28 @@ def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.nda
 
 def verify_all(corr: Correspondences, raw: dict, K: np.ndarray, estimator: str, threshold_px: float,
                min_inliers: int, rng: np.random.Generator, confidence: float = 0.999, max_h_ratio: float = 0.9,
-               workers: int = 0) -> None:
+               workers: int = 0, seed: int = 0) -> None:
     """Fill corr.pairs with verified matches; pairs below `min_inliers` are kept with kind "failed".
 
-    With the USAC estimator the essential matrices of all pairs are found first, in `workers` threads (0: one per
-    core): cv2 releases the GIL and USAC seeds its own generator on every call, so the result equals the
-    sequential loop's. The parts that draw from `rng` then run in pair order, as before. (cv2.RANSAC draws from
-    a per-thread generator, so that estimator stays sequential.)
+    The cv2 estimators see each pair's matches in the order `seeded_order(seed, (i, j), M)`, so `seed` changes
+    their samples. With the USAC estimator the essential matrices of all pairs are found first, in `workers`
+    threads (0: one per core): cv2 releases the GIL and the order depends on the pair only, so the result equals
+    the sequential loop's. The parts that draw from `rng` then run in pair order, as before. (cv2.RANSAC draws
+    from a per-thread generator, so that estimator stays sequential.)
     """
     uv = {(i, j): (corr.keypoints[i][a], corr.keypoints[j][b]) for (i, j), (a, b) in raw.items()}
+    orders = {key: seeded_order(seed, key, len(uv[key][0])) for key in uv}
     essentials: dict = {}
     if estimator == "usac_magsac" and _workers(workers) > 1:
         keys = [key for key in uv if len(uv[key][0]) >= 8]
         with ThreadPoolExecutor(max_workers=_workers(workers)) as pool:
-            found = pool.map(lambda key: _essential_cv2(*uv[key], K[key[0]], K[key[1]], estimator, threshold_px,
-                                                        confidence), keys)
+            found = pool.map(lambda key: essential_cv2(*uv[key], K[key[0]], K[key[1]], estimator, threshold_px,
+                                                       confidence, orders[key]), keys)
             essentials = dict(zip(keys, found))
     for (i, j), (a, b) in raw.items():
         uv_i, uv_j = uv[(i, j)]
         inl, kind, F, ratio = verify_pair(uv_i, uv_j, K[i], K[j], estimator, threshold_px, rng, confidence, max_h_ratio,
-                                          essential=essentials.get((i, j)))
+                                          essential=essentials.get((i, j)), order=orders[(i, j)])
         if inl.sum() < min_inliers:
             kind = "failed"
         corr.pairs[(i, j)] = PairMatches2D(a, b, inl, kind, F, ratio)

@@ -19,7 +19,7 @@ from harness.core.recorder import NullRecorder
 from methods.sfm.bundle import bundle_adjust, bundle_adjust_schur
 from methods.sfm.epipolar import disambiguate_pose, essential_from_fundamental
 from methods.sfm.errors import DegenerateError
-from methods.sfm.features import Correspondences
+from methods.sfm.features import Correspondences, essential_cv2, seeded_order
 from methods.sfm.pnp import normalised_coords, pnp_nonlinear, pnp_ransac_cv2, pnp_ransac_linear, reprojection_error_sq
 from methods.sfm.triangulation import (
     max_ray_angles_grouped, triangulate_linear_grouped, triangulate_nonlinear, triangulate_linear,
@@ -94,11 +94,12 @@ class IncrementalMapper:
     """
 
     def __init__(self, corr: Correspondences, K: np.ndarray, cfg, rng: np.random.Generator, recorder=None,
-                 images=None, log=print):
+                 images=None, log=print, seed: int = 0):
         self.corr = corr
         self.K = np.asarray(K, np.float64)
         self.cfg = cfg
         self.rng = rng
+        self.seed = int(seed)  # with the pair, it orders the matches cv2's estimators see (features.seeded_order)
         self.rec = recorder if recorder is not None else NullRecorder("sfm")
         self.images = images
         self.log = log
@@ -269,17 +270,13 @@ class IncrementalMapper:
             E = essential_from_fundamental(F, self.K[i], self.K[j])
             T, _, _ = disambiguate_pose(E, uv_i, uv_j, self.K[i], self.K[j])
             return T
-        import cv2
-
-        xi = normalised_coords(uv_i, self.K[i])
-        xj = normalised_coords(uv_j, self.K[j])
-        f = np.mean([self.K[i][0, 0], self.K[i][1, 1], self.K[j][0, 0], self.K[j][1, 1]])
-        E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.9999,
-                                       threshold=self.cfg["verify_threshold_px"] / f, maxIters=10000)
+        E, m = essential_cv2(uv_i, uv_j, self.K[i], self.K[j], "usac_magsac", self.cfg["verify_threshold_px"],
+                             0.9999, seeded_order(self.seed, (i, j, 1), len(uv_i)))
         if E is None:
             raise DegenerateError("findEssentialMat failed")
-        m = mask.ravel().astype(bool)
-        T, _, _ = disambiguate_pose(E[:3], xi[m], xj[m], np.eye(3), np.eye(3))
+        xi = normalised_coords(uv_i[m], self.K[i])
+        xj = normalised_coords(uv_j[m], self.K[j])
+        T, _, _ = disambiguate_pose(E, xi, xj, np.eye(3), np.eye(3))
         return T
 
     def initialise(self, allowed: set | None = None) -> bool:
@@ -358,7 +355,8 @@ class IncrementalMapper:
                 if self.cfg["pnp"] == "linear":
                     T, inl = pnp_ransac_linear(X, uv, self.K[img], self.cfg["pnp_threshold_px"], self.rng)
                 else:
-                    T, inl = pnp_ransac_cv2(X, uv, self.K[img], self.cfg["pnp_threshold_px"], flag=self.cfg["pnp"])
+                    T, inl = pnp_ransac_cv2(X, uv, self.K[img], self.cfg["pnp_threshold_px"], flag=self.cfg["pnp"],
+                                            order=self.rng.permutation(len(X)))
                 if self.cfg["pnp_refine"]:
                     # nonlinear refinement, then re-select inliers under the refined pose (a minimal 6-point
                     # DLT is unstable when the points' depth range is small, so RANSAC's inlier set can be

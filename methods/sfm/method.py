@@ -120,10 +120,9 @@ class SfM(Method):
             return self._run(inputs, recorder)
 
     def _run(self, inputs, rec) -> MethodResult:
-        import cv2
-
         opts = self.options
-        cv2.setRNGSeed(self.seed)
+        # cv2.setRNGSeed does not reach OpenCV's RANSAC / USAC generators: the seed acts through the order in which
+        # they see the matches (features.seeded_order) and through rng (own estimators, homography checks)
         rng = np.random.default_rng(self.seed)
         timer = StageTimer()
         n = inputs.n_images
@@ -141,12 +140,12 @@ class SfM(Method):
             if front == "sift":
                 raw = match_all_pairs(corr, opts.ratio, opts.mutual, workers=opts.threads)
             verify_all(corr, raw, inputs.K, opts.verify, opts.verify_threshold_px, opts.min_pair_inliers, rng,
-                       max_h_ratio=opts.max_h_ratio, workers=opts.threads)
+                       max_h_ratio=opts.max_h_ratio, workers=opts.threads, seed=self.seed)
         self._log_matches(inputs, corr, rec)
         n_good = sum(pm.kind != "failed" for pm in corr.pairs.values())
         rec.log_text(f"sfm: {n_good}/{len(corr.pairs)} verified pairs ({front} front end, {opts.verify})")
         with timer("mapping"):
-            mapper = IncrementalMapper(corr, inputs.K, opts, rng, rec, inputs.images, rec.log_text)
+            mapper = IncrementalMapper(corr, inputs.K, opts, rng, rec, inputs.images, rec.log_text, seed=self.seed)
             r = mapper.run()
         world_from_cam = np.full((n, 4, 4), np.nan)
         world_from_cam[r.registered] = invert_pose(r.cam_from_world[r.registered])

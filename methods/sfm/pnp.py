@@ -148,10 +148,13 @@ def pnp_nonlinear(
 
 def pnp_ransac_cv2(
     X: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float = 4.0, confidence: float = 0.999,
-    max_iters: int = 1000, flag: str = "sqpnp",
+    max_iters: int = 1000, flag: str = "sqpnp", order: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV solvePnPRansac with a minimal solver (`flag`: sqpnp, epnp, p3p, ap3p) and LM refinement on the
-    inliers. Returns cam_from_world (4, 4) and inliers (N,). Raises DegenerateError when it fails."""
+    inliers. Returns cam_from_world (4, 4) and inliers (N,). Raises DegenerateError when it fails.
+
+    solvePnPRansac samples from a generator with a fixed seed; `order` (a permutation of the N points, e.g. from
+    a seeded generator) is the order it sees the points in, which makes its samples depend on that seed."""
     import cv2
 
     flags = {"sqpnp": cv2.SOLVEPNP_SQPNP, "epnp": cv2.SOLVEPNP_EPNP, "p3p": cv2.SOLVEPNP_P3P,
@@ -159,13 +162,15 @@ def pnp_ransac_cv2(
     n = len(X)
     if n < 6:
         raise DegenerateError(f"pnp_ransac_cv2: need >= 6 points, got {n}")
+    order = np.arange(n) if order is None else np.asarray(order)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        np.ascontiguousarray(X, np.float64), np.ascontiguousarray(uv, np.float64), np.asarray(K, np.float64), None,
-        iterationsCount=max_iters, reprojectionError=threshold_px, confidence=confidence, flags=flags)
+        np.ascontiguousarray(X[order], np.float64), np.ascontiguousarray(uv[order], np.float64),
+        np.asarray(K, np.float64), None, iterationsCount=max_iters, reprojectionError=threshold_px,
+        confidence=confidence, flags=flags)
     if not ok or inl is None or len(inl) < 6:
         raise DegenerateError(f"pnp_ransac_cv2: no pose found among {n} points")
     mask = np.zeros(n, bool)
-    mask[inl.ravel()] = True
+    mask[order[inl.ravel()]] = True
     rvec, tvec = cv2.solvePnPRefineLM(X[mask], uv[mask], np.asarray(K, np.float64), None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec)
     T = make_pose(R, tvec.ravel())
