@@ -9,7 +9,7 @@ from harness.core.geometry import (
     fundamental_from_poses, intrinsics_matrix, invert_pose, look_at, project, relative_pose,
     rotation_angle_between, so3_exp, make_pose,
 )
-from methods.sfm.bundle import bundle_adjust, reprojection_errors
+from methods.sfm.bundle import bundle_adjust, bundle_adjust_colmap, bundle_adjust_schur, reprojection_errors
 from methods.sfm.epipolar import (
     disambiguate_pose, essential_from_fundamental, fundamental_8point, pose_candidates_from_essential,
     ransac_fundamental, sampson_distance_sq,
@@ -214,6 +214,51 @@ def test_bundle_adjustment_recovers_truth():
         assert np.abs(res.cam_from_world - Ts).max() < 1e-8
         assert np.abs(res.points - X).max() < 1e-8
         assert res.final_cost < 1e-12 < res.initial_cost
+
+
+def _perturbed(X, Ts, seed=5):
+    rng = np.random.default_rng(seed)
+    Tp = Ts.copy()
+    for c in range(2, len(Ts)):
+        Tp[c] = make_pose(so3_exp(rng.normal(0, 0.01, 3)), rng.normal(0, 0.02, 3)) @ Ts[c]
+    return Tp, X + rng.normal(0, 0.02, X.shape)
+
+
+@pytest.mark.parametrize("solver", ["schur", "scipy", "colmap"])
+def test_each_ba_solver_reaches_the_known_answer(solver):
+    """The three `ba_solver` choices on one synthetic problem with a known solution (noise-free observations,
+    cameras 0 and 1 fixed so the gauge and scale are pinned): each returns the true cameras and points."""
+    X, Ts, oc, op, ouv = _ba_problem(0.0)
+    Kc = np.repeat(K[None], len(Ts), 0)
+    Tp, Xp = _perturbed(X, Ts)
+    common = dict(fixed_cams=[0, 1], loss="linear", ftol=1e-15)
+    if solver == "scipy":
+        res = bundle_adjust(Tp, Xp, oc, op, ouv, Kc, max_nfev=100, **common)
+    else:
+        res = {"schur": bundle_adjust_schur, "colmap": bundle_adjust_colmap}[solver](Tp, Xp, oc, op, ouv, Kc,
+                                                                                   max_iters=100, **common)
+    assert np.abs(res.cam_from_world - Ts).max() < 1e-8
+    assert np.abs(res.points - X).max() < 1e-8
+    assert res.final_cost < 1e-12 < res.initial_cost
+    assert res.final_rmse_px < 1e-6 < res.initial_rmse_px
+
+
+@pytest.mark.parametrize("loss", ["cauchy", "soft_l1", "huber"])
+def test_colmap_ba_agrees_with_schur_under_robust_losses(loss):
+    """Noise and outliers: COLMAP's adjuster and the own Schur LM minimise the same robust cost (Ceres applies the
+    loss to |r|^2 as the IRLS weights do), so they end at the same cost and nearly the same cameras."""
+    X, Ts, oc, op, ouv = _ba_problem(1.0)
+    Kc = np.repeat(K[None], len(Ts), 0)
+    rng = np.random.default_rng(6)
+    bad = rng.choice(len(oc), len(oc) // 20, replace=False)
+    ouv = ouv.copy()
+    ouv[bad] += rng.uniform(-40, 40, (len(bad), 2))
+    Tp, Xp = _perturbed(X, Ts, seed=7)
+    kw = dict(fixed_cams=[0, 1], loss=loss, f_scale=2.0, max_iters=100, ftol=1e-12)
+    a = bundle_adjust_schur(Tp, Xp, oc, op, ouv, Kc, **kw)
+    b = bundle_adjust_colmap(Tp, Xp, oc, op, ouv, Kc, **kw)
+    assert abs(a.final_cost - b.final_cost) < 1e-6 * a.initial_cost
+    assert np.abs(a.cam_from_world - b.cam_from_world).max() < 1e-4
 
 
 def test_bundle_adjustment_noise_and_outliers():

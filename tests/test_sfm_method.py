@@ -55,6 +55,15 @@ def test_sfm_matches_noise_free_is_exact(preset):
     assert res.stats["mean_reproj_error_px"] < 1e-4
 
 
+@pytest.mark.parametrize("solver", ["scipy", "colmap"])
+def test_sfm_other_ba_solvers_noise_free_are_exact(solver):
+    scene = _matches_scene()
+    res = run_on_scene(SfM.create("default", ba_solver=solver), scene)
+    assert res.registered.all()
+    m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
+    assert m["ate_rel"] < 1e-6 and m["rot_err_deg"] < 1e-5
+
+
 @pytest.mark.parametrize("preset", ["default", "seed"])
 def test_sfm_matches_noise_and_outliers(preset):
     scene = _matches_scene(noise=1.0, outlier_frac=0.3, seed=1)

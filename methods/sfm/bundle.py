@@ -1,4 +1,6 @@
-"""Sparse bundle adjustment over all cameras and points (scipy least_squares, analytic sparse Jacobian).
+"""Sparse bundle adjustment over all cameras and points, three solvers of one problem: scipy least_squares
+(analytic sparse Jacobian), this project's Levenberg-Marquardt with the Schur complement, and COLMAP's bundle
+adjuster through pycolmap (the comparator).
 
 Convention: cameras as cam_from_world (C, 4, 4), points (P, 3) world, observations as parallel arrays
 obs_cam (M,), obs_point (M,), obs_uv (M, 2) pixels, K (C, 3, 3). The rotation of camera c is updated as
@@ -324,3 +326,110 @@ def bundle_adjust_schur(
             break
     final_rmse = float(np.sqrt(np.mean(np.sum(r**2, 1)))) if M else 0.0
     return BundleResult(make_pose(R, t), X, initial_cost, cost, initial_rmse, final_rmse, it)
+
+
+# COLMAP's (Ceres') names for the robust losses; Ceres applies them to the squared norm of an observation's
+# two-coordinate residual, as bundle_adjust_schur's IRLS weights do.
+_COLMAP_LOSSES = {"linear": "TRIVIAL", "huber": "HUBER", "soft_l1": "SOFT_L1", "cauchy": "CAUCHY"}
+
+
+def bundle_adjust_colmap(
+    cam_from_world: np.ndarray,
+    points: np.ndarray,
+    obs_cam: np.ndarray,
+    obs_point: np.ndarray,
+    obs_uv: np.ndarray,
+    K: np.ndarray,
+    fixed_cams: np.ndarray | list[int] = (0,),
+    loss: str = "soft_l1",
+    f_scale: float = 1.0,
+    max_iters: int = 50,
+    ftol: float = 1e-6,
+) -> BundleResult:
+    """The same problem as `bundle_adjust`, solved by COLMAP's bundle adjuster (pycolmap, Ceres LM with its own
+    Schur-complement solvers): a comparator for this project's solvers on identical input.
+
+    The problem becomes a pycolmap.Reconstruction: one PINHOLE camera per view with its K held constant (the
+    harness pixel convention is kept throughout; PINHOLE's projection is the same formula), one image with a
+    trivial frame per camera, one 3D point per row of `points` with its observations as the track. The poses of
+    `fixed_cams` are constant (the same gauge as the other solvers: the scale stays free). Costs are reported as
+    by the other solvers (0.5 * sum of the robust loss of |r|^2, px^2)."""
+    import pycolmap
+
+    cam_from_world = np.asarray(cam_from_world, np.float64)
+    points = np.asarray(points, np.float64)
+    obs_cam = np.asarray(obs_cam, np.int64)
+    obs_point = np.asarray(obs_point, np.int64)
+    obs_uv = np.asarray(obs_uv, np.float64)
+    C, P, M = len(cam_from_world), len(points), len(obs_cam)
+    rec = pycolmap.Reconstruction()
+    # each observation's index within its image's keypoint list
+    order = np.argsort(obs_cam, kind="stable")
+    counts = np.bincount(obs_cam, minlength=C)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    point2d_idx = np.empty(M, np.int64)
+    point2d_idx[order] = np.arange(M) - starts[obs_cam[order]]
+    for c in range(C):
+        k = K[c]
+        # the camera's size only bounds where COLMAP expects keypoints; it plays no part in the cost
+        width = int(np.ceil(max(2 * k[0, 2] + 1, obs_uv[obs_cam == c, 0].max(initial=0) + 1)))
+        height = int(np.ceil(max(2 * k[1, 2] + 1, obs_uv[obs_cam == c, 1].max(initial=0) + 1)))
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(
+            camera_id=c + 1, model="PINHOLE", width=width, height=height,
+            params=[k[0, 0], k[1, 1], k[0, 2], k[1, 2]]))
+        image = pycolmap.Image(name=f"{c}", keypoints=obs_uv[order[starts[c]: starts[c] + counts[c]]],
+                               camera_id=c + 1, image_id=c + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(cam_from_world[c, :3, :4]))
+    by_point = np.argsort(obs_point, kind="stable")
+    p_counts = np.bincount(obs_point, minlength=P)
+    p_starts = np.concatenate([[0], np.cumsum(p_counts)[:-1]])
+    point_ids = np.zeros(P, np.int64)
+    for p in range(P):
+        obs = by_point[p_starts[p]: p_starts[p] + p_counts[p]]
+        track = pycolmap.Track()
+        for o in obs:
+            track.add_element(int(obs_cam[o]) + 1, int(point2d_idx[o]))
+        point_ids[p] = rec.add_point3D(points[p], track)
+    config = pycolmap.BundleAdjustmentConfig()
+    for c in range(C):
+        config.add_image(c + 1)
+        config.set_constant_cam_intrinsics(c + 1)
+    for c in fixed_cams:
+        config.set_constant_rig_from_world_pose(int(c) + 1)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = False
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, _COLMAP_LOSSES[loss])
+    options.ceres.loss_function_scale = float(f_scale)
+    solver = options.ceres.solver_options
+    solver.max_num_iterations = int(max_iters)
+    solver.function_tolerance = float(ftol)
+    solver.gradient_tolerance = 1e-10  # COLMAP's 1e-4 stops short of the known answers (1e-8 px residuals)
+    solver.num_threads = 1  # like the project's solvers; Ceres' result does not depend on it
+    r0 = obs_uv - _project(K[obs_cam], np.einsum("mij,mj->mi", cam_from_world[obs_cam, :3, :3], points[obs_point])
+                           + cam_from_world[obs_cam, :3, 3])[0]
+    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    if not summary.is_solution_usable():
+        raise RuntimeError(f"COLMAP bundle adjustment: {summary.brief_report()}")
+    out_T = np.stack([make_pose(*_rt(rec.image(c + 1).cam_from_world())) for c in range(C)]) if C else cam_from_world
+    out_X = np.array([rec.point3D(int(i)).xyz for i in point_ids], np.float64).reshape(P, 3)
+    r1 = reprojection_errors(out_T, out_X, obs_cam, obs_point, obs_uv, K)
+    cost0, _ = _irls_weights(np.sum(r0**2, 1), loss, f_scale)
+    cost1, _ = _irls_weights(r1**2, loss, f_scale)
+    return BundleResult(
+        out_T, out_X, 0.5 * f_scale**2 * float(np.sum(cost0)), 0.5 * f_scale**2 * float(np.sum(cost1)),
+        float(np.sqrt(np.mean(np.sum(r0**2, 1)))) if M else 0.0, float(np.sqrt(np.mean(r1**2))) if M else 0.0,
+        _ceres_iterations(summary))
+
+
+def _ceres_iterations(summary) -> int:
+    """LM iterations (successful and rejected steps) of a pycolmap bundle adjustment summary (0 if unknown)."""
+    ceres = getattr(summary, "ceres_summary", None)
+    return int(ceres.num_successful_steps + ceres.num_unsuccessful_steps) if ceres is not None else 0
+
+
+def _rt(rigid) -> tuple[np.ndarray, np.ndarray]:
+    m = np.asarray(rigid.matrix(), np.float64)
+    return m[:, :3], m[:, 3]

@@ -16,7 +16,7 @@ from scipy.sparse.csgraph import connected_components
 
 from harness.core.geometry import invert_pose
 from harness.core.recorder import NullRecorder
-from methods.sfm.bundle import bundle_adjust, bundle_adjust_schur
+from methods.sfm.bundle import bundle_adjust, bundle_adjust_colmap, bundle_adjust_schur
 from methods.sfm.epipolar import disambiguate_pose, essential_from_fundamental
 from methods.sfm.errors import DegenerateError
 from methods.sfm.features import Correspondences, essential_cv2, seeded_order
@@ -227,9 +227,10 @@ class IncrementalMapper:
         fixed = [int(cam_pos[self.r.order[0]])]
         args = (self.r.cam_from_world[cams], self.r.points[pts], cam_pos[t.obs_image[sel]], pt_pos[t.obs_track[sel]],
                 self.obs_uv[sel], self.K[cams])
-        if self.cfg["ba_solver"] == "schur":
-            res = bundle_adjust_schur(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
-                                      max_iters=max_nfev, ftol=ftol)
+        if self.cfg["ba_solver"] in ("schur", "colmap"):
+            solver = bundle_adjust_schur if self.cfg["ba_solver"] == "schur" else bundle_adjust_colmap
+            res = solver(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
+                         max_iters=max_nfev, ftol=ftol)
         else:  # "scipy" (the options' choices admit nothing else)
             res = bundle_adjust(*args, fixed_cams=fixed, loss=self.cfg["ba_loss"], f_scale=self.cfg["ba_f_scale"],
                                 max_nfev=max_nfev, ftol=ftol, use_analytic=self.cfg["ba_jacobian"] == "analytic")

@@ -80,7 +80,8 @@ class SfMOptions(Options):
     ba_loss: str = option("cauchy", "bundle adjustment robust loss", choices=("linear", "huber", "soft_l1", "cauchy"))
     ba_f_scale: float = option(1.0, "robust loss scale [px]", minimum=1e-6)
     ba_solver: str = option("schur", "schur (own LM, Schur complement, IRLS) | scipy (least_squares, sparse "
-                            "Jacobian, lsmr)", choices=("schur", "scipy"))
+                            "Jacobian, lsmr) | colmap (pycolmap's bundle adjuster, Ceres, on the same problem)",
+                            choices=("schur", "scipy", "colmap"))
     ba_jacobian: str = option("analytic", "scipy solver's Jacobian: analytic | sparsity (finite differences over "
                               "the visibility pattern)", choices=("analytic", "sparsity"))
     ba_growth: float = option(1.3, "global BA when the registered count grew by this factor since the last one",
