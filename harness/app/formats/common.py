@@ -26,6 +26,7 @@ Images that no entry matches are unregistered, as for any method; two entries th
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
@@ -149,15 +150,15 @@ def text_lines(path: Path, what: str) -> list[tuple[int, list[str]]]:
 
 
 def first_line_width(path: Path) -> int | None:
-    """How many numbers the first data line of a text file holds (format detection); None if it holds other words
-    or the file has no data line."""
+    """How many fields the first data line of a text file holds (format detection), where all but the first
+    (a TUM timestamp may be an image name) are numbers; None if others are words or the file has no data line."""
     try:
         with open(path, encoding="utf-8-sig", errors="replace") as fh:
             for line in fh:
                 if line.strip() and not line.lstrip().startswith("#"):
                     tokens = line.split()
                     try:
-                        [float(t) for t in tokens]
+                        [float(t) for t in tokens[1:]]
                     except ValueError:
                         return None
                     return len(tokens)
@@ -228,9 +229,9 @@ def _match_names(keys: list[str], image_names: list[str]) -> list[int | None]:
 
 
 def _place(pose_file: PoseFile, k: int) -> str:
-    """Where entry k is, without the file name: 'line 7', 'frame 3', 'row 2', 'image id 5'."""
+    """Where entry k is, without the file name: 'line 7', 'frame 3', 'row 2', 'images.txt:4' (a model folder's file)."""
     rest = pose_file.where[k].removeprefix(str(pose_file.path))
-    return f"line {rest[1:]}" if rest.startswith(":") else rest.lstrip(": ")
+    return f"line {rest[1:]}" if re.fullmatch(r":\d+", rest) else rest.lstrip("/: ")
 
 
 def _unmatched_error(pose_file: PoseFile, bad: list[int], scene: str, n: int, kind: str) -> HarnessError:
@@ -248,8 +249,12 @@ def _timestamp_indices(pose_file: PoseFile, image_names: list[str]) -> tuple[lis
         return by_name, "timestamp=name"
     out: list[int | None] = []
     for token in pose_file.keys:
-        value = float(token)
-        out.append(int(value) if value == int(value) and 0 <= value < len(image_names) else None)
+        try:
+            value = float(token)
+        except ValueError:
+            value = float("nan")
+        out.append(int(value) if np.isfinite(value) and value == int(value) and 0 <= value < len(image_names)
+                   else None)
     return out, "timestamp=index"
 
 

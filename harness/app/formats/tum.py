@@ -22,6 +22,7 @@ import numpy as np
 
 from harness.app.formats.common import Estimate, PoseFile, check_quaternion, numbers, text_lines
 from harness.core.atomic import atomic_write_bytes
+from harness.core.errors import HarnessError
 from harness.core.geometry import make_pose, quat_wxyz_from_rotation, rotation_from_quat_wxyz
 
 NAME = "tum"
@@ -34,13 +35,15 @@ def read(path: Path) -> PoseFile:
     keys, where, poses = [], [], []
     for lineno, tokens in text_lines(path, "TUM pose"):
         at = f"{path}:{lineno}"
-        values = numbers(tokens, at, FIELDS, 8)
-        quat_xyzw = values[4:8]
+        if len(tokens) != 8:
+            raise HarnessError(f"{at}: expected 8 fields ({FIELDS}), got {len(tokens)}")
+        values = numbers(tokens[1:], at, FIELDS.partition(" ")[2], 7)  # the timestamp may be an image name
+        quat_xyzw = values[3:7]
         check_quaternion(at, quat_xyzw, "quaternion (qx qy qz qw)")
         R = rotation_from_quat_wxyz(np.roll(quat_xyzw, 1))
         keys.append(tokens[0])
         where.append(at)
-        poses.append(make_pose(R, values[1:4]))
+        poses.append(make_pose(R, values[:3]))
     return PoseFile(path, NAME, keys, "timestamp", where, np.stack(poses))
 
 
