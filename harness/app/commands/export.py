@@ -9,7 +9,9 @@ options; where it cannot be loaded (another machine, no data) the sizes are assu
 says so. `--reference` writes the scene's reference poses with the scene's K (no points).
 
 Default output beside the run: `<run>.<fmt>.txt` (tum, kitti), `<run>.colmap/`, `<run>.nerfstudio/transforms.json`,
-`<run>.poses_bounds.npy`, with `.reference` before the format for --reference. Files that exist are refused unless
+`<run>.poses_bounds.npy`, with `.reference` before the format for --reference; `-o` names another file or folder
+(for llff and nerfstudio a name without .npy / .json is a folder holding poses_bounds.npy / transforms.json, the
+names their tools look for). Files that exist are refused unless
 --force (which, for COLMAP, first removes the folder's model files of either kind so no stale .bin shadows a .txt).
 Every file is written atomically (harness.core.atomic).
 """
@@ -66,13 +68,16 @@ def _scene(results: dict, names: list[str], data_root: str | None):
 
 
 def _output(run_json: Path, fmt: str, reference: bool, output: str | None) -> tuple[Path, Path]:
-    """(the path the user names, the file or folder written: nerfstudio's transforms.json inside its folder)."""
+    """(the path the user names, the file written: transforms.json / poses_bounds.npy inside a folder named without
+    the .json / .npy suffix)."""
     if output:
         target = Path(output).expanduser()
     else:
         target = run_json.with_name(run_json.stem + (".reference" if reference else "") + DEFAULT_SUFFIX[fmt])
     if fmt == "nerfstudio" and target.suffix != ".json":
         return target, target / "transforms.json"
+    if fmt == "llff" and target.suffix != ".npy":
+        return target, target / "poses_bounds.npy"
     return target, target
 
 
@@ -93,7 +98,8 @@ def _refuse_overwrite(fmt: str, target: Path, written: Path, force: bool) -> Non
 @click.argument("run_json", type=click.Path(dir_okay=False))
 @click.option("--to", "fmt", required=True, type=click.Choice(EXPORT_FORMATS), help="Format to write.")
 @click.option("-o", "--output", default=None, type=click.Path(),
-              help="File (tum, kitti, llff, nerfstudio .json) or folder (colmap, nerfstudio) to write.")
+              help="File to write (tum, kitti; llff .npy, nerfstudio .json) or folder (colmap; llff, nerfstudio "
+                   "without that suffix: the fixed file name inside).")
 @click.option("--reference", is_flag=True, help="Write the scene's reference poses instead of the run's estimate.")
 @click.option("--binary", is_flag=True, help="COLMAP: write .bin files instead of .txt.")
 @click.option("--force", is_flag=True, help="Overwrite files that exist (refused otherwise).")
