@@ -4,7 +4,10 @@ matchingI.txt lists features of image I (1-based) and their matches in later ima
   line 1 (optional):  `nFeatures: N` -- N is NOT the number of lines that follow, so files are read to EOF
   every other line:   `n r g b u v  j1 u1 v1  j2 u2 v2 ...` with n - 1 (j, u, v) triplets
 (u, v) are pixel coordinates (origin top-left) in image I, (u_k, v_k) the matching feature in image j_k.
-Some copies have CRLF line ends and no header; both are accepted. There are no reference poses.
+Copies come with CRLF (or CR) line ends, blank or trailing-space lines, no header, images named 1.jpg or
+0001.png, and calibration.txt as a plain 3x3 or MATLAB-style `K = [fx 0 cx; 0 fy cy; 0 0 1]` with comments or
+an image list after it (`parse_calibration`); all are accepted, anything else is refused naming the file and
+line. There are no reference poses.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.common import check_finite, check_intrinsics, check_scene, read_numbers, require_dir
+from datasets.common import check_finite, check_intrinsics, check_scene, read_text, require_dir
 from datasets.imageio import IMAGE_SUFFIXES, read_image
 from harness.core.errors import HarnessError
 from harness.core.scene import PairMatches, Provenance, Scene
@@ -39,6 +42,123 @@ def _numbered_images(folder: Path) -> list[Path]:
     return [found[k] for k in sorted(found)]
 
 
+# a comment runs from one of these to the end of its line (MATLAB %, shell / Python #, C++ //)
+_COMMENT = re.compile(r"(%|#|//).*")
+# a label before the numbers of a row or before the bracket: `K =`, `K:`, `intrinsics:`
+_LABEL = re.compile(r"^\s*[A-Za-z_][A-Za-z0-9_]*\s*[:=]")
+_SEPARATORS = re.compile(r"[,\s]+")
+_WHAT = "calibration file"
+
+
+def parse_calibration(path: Path) -> np.ndarray:
+    """K (3, 3) from a course calibration.txt, in the forms it comes in:
+
+    - plain: three rows of three numbers (or one row of nine), spaces or commas between them;
+    - MATLAB style: `K = [fx 0 cx; 0 fy cy; 0 0 1]` (a trailing `;` or not), on one line or over several, rows
+      ended by `;` or by the line end, numbers separated by spaces or commas;
+    - either with comments (`%`, `#`, `//` to the end of the line), an optional label (`K =`, `K:`) and anything
+      after the matrix (an image list, notes), which is ignored.
+    Raises HarnessError "<path>:<line>: calibration file: ..." naming the line of the first token that is not a
+    finite number, of a row of the wrong length, or of a bracket left open.
+    """
+    text = read_text(path, _WHAT)
+    lines = [_COMMENT.sub("", line) for line in text.splitlines()]
+    opened = next((n for n, line in enumerate(lines) if "[" in line), None)
+    # the bracket form, unless rows of plain numbers come before the first bracket (then K is the plain rows)
+    if opened is not None and not any(_is_number_row(line) for line in lines[:opened]):
+        rows = _bracket_rows(path, lines, opened)
+    else:
+        rows = _plain_rows(path, lines)
+    if len(rows) == 1 and len(rows[0][1]) == 9:
+        return np.array(rows[0][1], dtype=np.float64).reshape(3, 3)
+    if len(rows) < 3:
+        where = f"{path}:{rows[-1][0]}" if rows else str(path)
+        raise HarnessError(f"{where}: {_WHAT}: expected the 3x3 K (three rows of three numbers, or "
+                           f"`K = [fx 0 cx; 0 fy cy; 0 0 1]`), found {len(rows)} row(s)")
+    return np.array([r for _, r in rows[:3]], dtype=np.float64)
+
+
+def _numbers_or_none(path: Path, lineno: int, segment: str, label_ok: bool = False) -> list[float] | None:
+    """The numbers of one row (spaces / commas between them; with label_ok, after an optional `K =` label), None for
+    an empty row; HarnessError naming the line for a token that is not a finite number."""
+    if label_ok:
+        segment = _LABEL.sub("", segment, count=1)
+    tokens = [t for t in _SEPARATORS.split(segment.strip()) if t]
+    if not tokens:
+        return None
+    values = []
+    for token in tokens:
+        try:
+            value = float(token)
+        except ValueError:
+            raise HarnessError(f"{path}:{lineno}: {_WHAT}: expected a number, got {token!r}") from None
+        if not np.isfinite(value):
+            raise HarnessError(f"{path}:{lineno}: {_WHAT}: expected a finite number, got {token!r}")
+        values.append(value)
+    return values
+
+
+def _row_of_three(path: Path, lineno: int, values: list[float], n_rows: int) -> None:
+    if len(values) != 3 and not (n_rows == 0 and len(values) == 9):
+        raise HarnessError(f"{path}:{lineno}: {_WHAT}: expected 3 numbers in row {n_rows + 1} of K, got {len(values)}")
+
+
+def _plain_rows(path: Path, lines: list[str]) -> list[tuple[int, list[float]]]:
+    """Rows of numbers from the top until K is complete (3 rows of 3, or 1 of 9); what follows is not read."""
+    rows: list[tuple[int, list[float]]] = []
+    for n, line in enumerate(lines, 1):
+        values = _numbers_or_none(path, n, line, label_ok=not rows)
+        if values is None:
+            continue
+        _row_of_three(path, n, values, len(rows))
+        rows.append((n, values))
+        if len(rows) == 3 or len(values) == 9:
+            break
+    return rows
+
+
+def _bracket_rows(path: Path, lines: list[str], opened: int) -> list[tuple[int, list[float]]]:
+    """Rows inside the bracket that opens on line index `opened`, up to the bracket that closes it: a row ends at
+    `;`, at a line end or at an inner `]` (`[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`); text after it is ignored."""
+    rows: list[tuple[int, list[float]]] = []
+    depth = 0
+
+    def flush(segment: list[str], lineno: int) -> None:
+        values = _numbers_or_none(path, lineno, "".join(segment))
+        if values is not None:
+            _row_of_three(path, lineno, values, len(rows))
+            rows.append((lineno, values))
+        segment.clear()
+
+    for n in range(opened, len(lines)):
+        line = lines[n] if n > opened else lines[n][lines[n].index("["):]
+        segment: list[str] = []
+        for ch in line:
+            if ch == "[":
+                flush(segment, n + 1)
+                depth += 1
+            elif ch == "]":
+                flush(segment, n + 1)
+                depth -= 1
+                if depth == 0:
+                    return rows
+            elif ch == ";":
+                flush(segment, n + 1)
+            else:
+                segment.append(ch)
+        flush(segment, n + 1)
+    raise HarnessError(f"{path}:{opened + 1}: {_WHAT}: '[' is never closed by ']'")
+
+
+def _is_number_row(line: str) -> bool:
+    tokens = [t for t in _SEPARATORS.split(_LABEL.sub("", line, count=1).strip()) if t]
+    try:
+        [float(t) for t in tokens]
+    except ValueError:
+        return False
+    return bool(tokens)
+
+
 def parse_matching_file(path: Path, image_id: int, sizes_wh: list[tuple[int, int]]) -> dict[int, tuple[list, list, list]]:
     """Parse matching<image_id>.txt -> {j (1-based): ([uv_i], [uv_j], [rgb])} for every image j it matches.
 
@@ -51,12 +171,16 @@ def parse_matching_file(path: Path, image_id: int, sizes_wh: list[tuple[int, int
     out: dict[int, tuple[list, list, list]] = {}
     # utf-8-sig: skip a byte-order mark; newline=None: CRLF -> \n
     with open(path, encoding="utf-8-sig", errors="replace", newline=None) as fh:
+        first = True
         for lineno, line in enumerate(fh, 1):
             tokens = line.split()
             if not tokens:
                 continue
-            if lineno == 1 and _HEADER.match(line):
+            # the header is the first line with text (blank lines before it are skipped, like any blank line)
+            if first and _HEADER.match(line):
+                first = False
                 continue
+            first = False
             where = f"{path}:{lineno}"
             try:
                 values = [float(t) for t in tokens]
@@ -115,10 +239,7 @@ def load(path: Path) -> Scene:
     """
     folder = require_dir(path, "matches scene folder")
     calib = folder / "calibration.txt"
-    k = read_numbers(calib, "calibration file")  # refuses nan / inf, naming the line
-    if k.size != 9:
-        raise HarnessError(f"{calib}: expected 9 numbers (3x3 K), got {k.size}")
-    K = k.reshape(3, 3)
+    K = parse_calibration(calib)
     check_intrinsics(calib, K)
     files = _numbered_images(folder)
     n = len(files)

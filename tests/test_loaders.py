@@ -506,3 +506,101 @@ def test_strecha_inconsistent_k_file_is_ignored(tmp_path):
     scene = strecha.load(dst)
     np.testing.assert_allclose(scene.K[0], scale_intrinsics(np.loadtxt(src / "K_fullres.txt"), 0.25), atol=1e-9)
     assert "K_images_4.txt disagrees" in scene.provenance.notes
+
+
+# --------------------------------------------------------------------------------------------------
+# Course data as it comes (datasets/matches.py): calibration.txt forms, matching-file line ends, image names
+
+_COURSE_K = np.array([[20.0, 0.0, 7.5], [0.0, 20.0, 5.5], [0.0, 0.0, 1.0]])
+_COURSE_MATCHING1 = "nFeatures: 2\n3 10 20 30 1.5 2.5 2 3.5 4.5 3 5 6\n2 1 2 3 7 8 3 9 10\n"
+_COURSE_MATCHING2 = "1 5 5 5 4 4\n2 0 0 0 14.5 11 3 0 0\n"
+
+
+def _course_scene(folder: Path, calibration: str = "20 0 7.5\n0 20 5.5\n0 0 1\n", names=("1.png", "2.png", "3.png"),
+                  matching=(_COURSE_MATCHING1, _COURSE_MATCHING2), newline: str = "\n") -> Path:
+    """Three 16x12 images, calibration.txt and matching1/2.txt, written as given (bytes, `newline` line ends)."""
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for name in names:
+        cv2.imwrite(str(folder / name), rng.integers(0, 255, (12, 16, 3), dtype=np.uint8))
+    (folder / "calibration.txt").write_bytes(calibration.replace("\n", newline).encode())
+    for k, text in enumerate(matching, 1):
+        (folder / f"matching{k}.txt").write_bytes(text.replace("\n", newline).encode())
+    return folder
+
+
+def _same_matches(a, b) -> None:
+    assert sorted(a.matches) == sorted(b.matches) == [(0, 1), (0, 2), (1, 2)]
+    for pair, m in a.matches.items():
+        np.testing.assert_array_equal(b.matches[pair].uv_i, m.uv_i)
+        np.testing.assert_array_equal(b.matches[pair].uv_j, m.uv_j)
+        np.testing.assert_array_equal(b.matches[pair].colors, m.colors)
+
+
+@pytest.mark.parametrize("variant, text", [
+    ("plain 3x3", "20 0 7.5\n0 20 5.5\n0 0 1\n"),
+    ("plain with commas", "20, 0, 7.5\n0, 20, 5.5\n0, 0, 1\n"),
+    ("one row of nine", "20 0 7.5 0 20 5.5 0 0 1\n"),
+    ("MATLAB one line", "K = [20 0 7.5; 0 20 5.5; 0 0 1];\n"),
+    ("MATLAB one line, commas", "K=[20, 0, 7.5; 0, 20, 5.5; 0, 0, 1]\n"),
+    ("MATLAB several lines", "K = [20, 0, 7.5;\n     0, 20, 5.5;\n     0, 0, 1];\n"),
+    ("MATLAB rows by line ends", "K = [ 20 0 7.5\n 0 20 5.5\n 0 0 1 ]\n"),
+    ("nested brackets", "[[20, 0, 7.5], [0, 20, 5.5], [0, 0, 1]]\n"),
+    ("plain, comments and trailing image list", "% intrinsics\n20 0 7.5  # fx 0 cx\n0 20 5.5\n0 0 1\n1.png\n2.png\n3.png\n"),
+    ("MATLAB, comments and trailing image list", "% course data\nK = [20 0 7.5; 0 20 5.5; 0 0 1]; % pixels\n"
+                                                 "images: 1.png 2.png 3.png\n"),
+    ("labelled plain rows", "K: 20 0 7.5\n0 20 5.5\n0 0 1\n"),
+    ("CRLF and blank lines", "\r\n20 0 7.5\r\n\r\n0 20 5.5\r\n0 0 1\r\n"),
+])
+def test_course_calibration_variants_parse(tmp_path, variant, text):
+    scene = matches.load(_course_scene(tmp_path / "scene", calibration=text))
+    np.testing.assert_array_equal(scene.K[0], _COURSE_K)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("20 0 7.5\n0 20 x\n0 0 1\n", ":2: calibration file: expected a number, got 'x'"),
+    ("20 0\n0 20 5.5\n0 0 1\n", ":1: calibration file: expected 3 numbers in row 1 of K, got 2"),
+    ("K = [20 0 7.5; 0 20 5.5; 0 0 1\n", ":1: calibration file: '[' is never closed by ']'"),
+    ("K = [20 0 7.5; 0 20 5.5 7; 0 0 1]\n", ":1: calibration file: expected 3 numbers in row 2 of K, got 4"),
+    ("20 0 7.5\n0 20 5.5\n", ":2: calibration file: expected the 3x3 K"),
+    ("% nothing\n", "calibration file: expected the 3x3 K"),
+    ("20 0 7.5\n0 20 inf\n0 0 1\n", ":2: calibration file: expected a finite number, got 'inf'"),
+])
+def test_course_calibration_unreadable_names_file_and_line(tmp_path, text, fragment):
+    folder = _course_scene(tmp_path / "scene", calibration=text)
+    with pytest.raises(HarnessError) as err:
+        matches.load(folder)
+    message = _message(err)
+    assert message.startswith(str(folder / "calibration.txt")) and fragment in message and "\n" not in message
+
+
+@pytest.mark.parametrize("variant, transform", [
+    ("CRLF", lambda t: t.replace("\n", "\r\n")),
+    ("CR only", lambda t: t.replace("\n", "\r")),
+    ("blank lines", lambda t: "\n\n" + t.replace("\n", "\n\n")),
+    ("trailing spaces and tabs", lambda t: t.replace("\n", "  \t\n")),
+    ("lines of spaces", lambda t: t.replace("\n", "\n   \n")),
+    ("no final line end", lambda t: t.rstrip("\n")),
+    ("no header", lambda t: t.split("\n", 1)[1] if t.startswith("nFeatures") else t),
+])
+def test_course_matching_file_variants_read_the_same(tmp_path, variant, transform):
+    plain = matches.load(_course_scene(tmp_path / "plain"))
+    varied = matches.load(_course_scene(tmp_path / "varied", matching=tuple(
+        transform(t) for t in (_COURSE_MATCHING1, _COURSE_MATCHING2))))
+    _same_matches(plain, varied)
+
+
+@pytest.mark.parametrize("names", [("1.jpg", "2.jpg", "3.jpg"), ("0001.png", "0002.png", "0003.png"),
+                                   ("001.JPG", "002.JPG", "003.JPG")])
+def test_course_image_names_numbered_either_way(tmp_path, names):
+    plain = matches.load(_course_scene(tmp_path / "plain"))
+    scene = matches.load(_course_scene(tmp_path / "named", names=names))
+    assert scene.image_names == list(names) and scene.n_images == 3
+    _same_matches(plain, scene)
+
+
+def test_course_images_numbered_twice_or_with_gaps_are_refused(tmp_path):
+    with pytest.raises(HarnessError, match="two images numbered 1"):
+        matches.load(_course_scene(tmp_path / "twice", names=("1.png", "0001.jpg", "2.png", "3.png")))
+    with pytest.raises(HarnessError, match="missing 2"):
+        matches.load(_course_scene(tmp_path / "gap", names=("1.png", "3.png", "4.png")))
