@@ -223,14 +223,6 @@ def _open_viewer(path: Path) -> None:
 
 
 @main.command()
-@click.argument("run_path", type=click.Path())
-@user_errors
-def view(run_path) -> None:
-    """Open a run's recording (a .rrd, its .json, or a folder such as a bench) in the Rerun viewer."""
-    _open_viewer(Path(run_path))
-
-
-@main.command()
 @click.argument("what", type=click.Choice(["transnet"]))
 @click.option("--preset", default="cpu", show_default=True, help="Training preset.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a training option.")
@@ -259,6 +251,10 @@ def train(what, preset, sets, seed, device, out_dir) -> None:
         ckpt = train_mod.main(config, out, dev, seed, rec)
     click.echo(f"checkpoint: {ckpt}")
 
+
+from harness.app.commands.view import view as _view_command  # noqa: E402 - registered after the group exists
+
+main.add_command(_view_command)
 
 if __name__ == "__main__":
     main()
