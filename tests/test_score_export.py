@@ -164,8 +164,9 @@ def test_score_writes_what_run_writes(runs, tmp_path):
     from rerun.chunk import RrdReader
 
     paths = {c.entity_path for c in RrdReader(scored["recording"]).stream()}
-    assert "/world/external_mine/aligned/cam_0" in paths and "/world/external_mine/cam_0" in paths
-    assert "/world/gt/cam_0" in paths
+    # the recorder's own layout (docs/design.md): the file's cameras aligned over the reference, under the method
+    assert any(p.startswith("/world/external_mine/aligned") for p in paths), sorted(paths)
+    assert any(p.startswith("/world/gt/") for p in paths), sorted(paths)
 
 
 def test_reference_export_scores_perfectly(runs, tmp_path):
@@ -405,3 +406,16 @@ def test_export_without_the_scene_assumes_image_sizes_and_says_so(runs, tmp_path
     assert res.exit_code == 0, res.stderr
     assert "image sizes assumed from the principal points (2 cx + 1, 2 cy + 1): dataset 'fern' not found" in res.stderr
     assert "1 PINHOLE 96 72 " in (tmp_path / "run.colmap" / "cameras.txt").read_text()  # centred: exact here
+
+
+def test_colmap_sub_models_the_largest_or_model_n_said_on_stderr_and_in_stats(runs, tmp_path):
+    do_export(runs["full"], "colmap", "-o", tmp_path / "sparse" / "0")
+    do_export(runs["partial"], "colmap", "-o", tmp_path / "sparse" / "1", "--binary")
+    scored, res = do_score(tmp_path, tmp_path / "out")
+    assert "took COLMAP sub-model 0 (8 images; the largest; --set model=N takes another); others: 1: 7" in res.stderr
+    assert scored["stats"]["colmap_model"] == "0" and scored["stats"]["colmap_models"] == {"0": 8, "1": 7}
+    assert_same_metrics(runs["full"], scored)
+    scored, res = do_score(tmp_path / "sparse", tmp_path / "out", "--set", "model=1", "--force")
+    assert "took COLMAP sub-model 1 (7 images; asked with model=N); others: 0: 8" in res.stderr
+    assert scored["stats"]["colmap_model"] == "1" and scored["config"]["method"]["model"] == 1
+    assert_same_metrics(runs["partial"], scored)

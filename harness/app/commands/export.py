@@ -26,9 +26,9 @@ import click
 import numpy as np
 
 from harness.app.cli_common import user_errors
+from harness.app.formats import EXPORT_FORMATS
 from harness.core.errors import HarnessError
 
-EXPORT_FORMATS = ("tum", "kitti", "colmap", "nerfstudio", "llff")
 DEFAULT_SUFFIX = {"tum": ".tum.txt", "kitti": ".kitti.txt", "colmap": ".colmap", "nerfstudio": ".nerfstudio",
                   "llff": ".poses_bounds.npy"}
 SIZED_FORMATS = ("colmap", "nerfstudio", "llff")  # formats that hold intrinsics and image sizes
@@ -115,8 +115,6 @@ def export(run_json, fmt, output, reference, binary, force, data_root) -> None:
     arrays = read_arrays(run_json)
     names = [str(n) for n in arrays["image_names"]]
     n = len(names)
-    if binary and fmt != "colmap":
-        raise HarnessError(f"--binary applies to --to colmap only, not {fmt}")
     if reference and "ref_world_from_cam" not in arrays:
         raise HarnessError(f"{npz_of(run_json)}: the run's scene {results['dataset']} has no reference poses")
     target, written = _output(run_json, fmt, reference, output)

@@ -23,11 +23,12 @@ from typing import ClassVar
 import click
 
 from harness.app.cli_common import user_errors
+from harness.app.formats import FORMATS
 from harness.core.errors import HarnessError
 from harness.core.method import Method, MethodResult
 from harness.core.options import Options, option
 
-SCORE_FORMATS = ("auto", "tum", "kitti", "colmap", "nerfstudio", "llff", "harness")
+SCORE_FORMATS = ("auto", *FORMATS)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -67,15 +67,15 @@ def _intrinsics(meta: dict, frame: dict, where: str) -> tuple[np.ndarray | None,
     for key in INTRINSIC_KEYS:
         if key in frame or key in meta:
             values[key] = _number(frame[key] if key in frame else meta[key], where, key)
-    check_positive(where, np.array(list(values.values()) or [1.0]), " ".join(values) or "intrinsics")
+    if values:
+        check_positive(where, np.array(list(values.values())), " ".join(values))
     size = (values["w"], values["h"]) if "w" in values and "h" in values else None
     if "fl_x" in values:
-        if "cx" not in values or "cy" not in values:
-            if size is None:
-                raise HarnessError(f"{where}: fl_x without cx, cy needs w and h (the principal point defaults to "
-                                   f"the image centre)")
-        cx = values.get("cx", size[0] / 2 if size else 0.0) - PIXEL_OFFSET
-        cy = values.get("cy", size[1] / 2 if size else 0.0) - PIXEL_OFFSET
+        if ("cx" not in values or "cy" not in values) and size is None:
+            raise HarnessError(f"{where}: fl_x without cx, cy needs w and h (the principal point defaults to the "
+                               f"image centre)")
+        cx = (values["cx"] if "cx" in values else size[0] / 2) - PIXEL_OFFSET
+        cy = (values["cy"] if "cy" in values else size[1] / 2) - PIXEL_OFFSET
         return intrinsics_matrix(values["fl_x"], values.get("fl_y", values["fl_x"]), cx, cy), size, None
     if "camera_angle_x" in values:
         angle = values["camera_angle_x"]
