@@ -133,6 +133,35 @@ def test_sfm_unregistrable_view_is_reported_not_raised():
     res = run_on_scene(SfM.create("default"), scene)
     assert res.registered[:4].all() and not res.registered[4]
     assert np.isnan(res.world_from_cam[4]).all()
+    # the view left out is named with its reason
+    assert list(res.stats["unregistered"]) == ["4"] and "no verified pair" in res.stats["unregistered"]["4"]
+
+
+def _rotation_only_scene(n_views=4):
+    """Cameras turning about one centre: every pair is a homography, no pair can start a model."""
+    rng = np.random.default_rng(0)
+    K = intrinsics_matrix(500.0, 500.0, 320.0, 240.0)
+    X = rng.uniform(-1.5, 1.5, (400, 3)) + [0, 0, 6]
+    poses = [look_at([0, 0, 0], [0.15 * k, 0.05 * k, 6], up=[0, -1, 0]) for k in range(n_views)]
+    uvs = [project(K, invert_pose(T), X)[0] + rng.normal(0, 0.3, (len(X), 2)) for T in poses]
+    matches = {(i, j): PairMatches(uvs[i], uvs[j], np.full((len(X), 3), 128, np.uint8))
+               for i in range(n_views) for j in range(i + 1, n_views)}
+    images = [np.zeros((480, 640, 3), np.uint8) for _ in range(n_views)]
+    return Scene("rotation-only", [f"{k}.png" for k in range(n_views)], images, np.repeat(K[None], n_views, 0),
+                 np.stack(poses), Provenance("test", "", "exact"), matches=matches)
+
+
+def test_sfm_without_initial_pair_fails_in_one_line_naming_the_pairs():
+    from harness.core.errors import HarnessError
+
+    with pytest.raises(HarnessError) as info:
+        run_on_scene(SfM.create("default"), _rotation_only_scene())
+    message = str(info.value)
+    assert "\n" not in message and message.startswith("sfm: no initial pair")
+    # every pair was tried, each with its reason
+    for pair in ["(0,1)", "(0,2)", "(0,3)", "(1,2)", "(1,3)", "(2,3)"]:
+        assert pair in message
+    assert "init_min_points" in message or "degenerate" in message
 
 
 def test_sfm_synthetic_forward_reduced():

@@ -3,7 +3,8 @@ PnP, triangulation of new points, outlier filtering and bundle adjustment as the
 
 State convention: cam_from_world (N, 4, 4) for registered images (world = the first camera of the initial
 pair, baseline of the initial pair = 1), points (T, 3) per track (NaN until triangulated).
-Images that cannot be registered stay unregistered (reported, never an exception).
+Images that cannot be registered stay unregistered (`unregistered_reasons` says why); a scene without an
+acceptable initial pair raises HarnessError naming the pairs tried and why each was refused.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from harness.core.errors import HarnessError
 from harness.core.geometry import invert_pose
 from harness.core.recorder import NullRecorder
 from methods.sfm.bundle import bundle_adjust, bundle_adjust_colmap, bundle_adjust_schur
@@ -83,6 +85,7 @@ class Reconstruction:
     stats: dict = field(default_factory=dict)
     ba_costs: list = field(default_factory=list)
     reproj_history: list = field(default_factory=list)
+    refusals: dict = field(default_factory=dict)  # view -> why its last registration attempt was refused
 
 
 class IncrementalMapper:
@@ -280,41 +283,78 @@ class IncrementalMapper:
         T, _, _ = disambiguate_pose(E, xi, xj, np.eye(3), np.eye(3))
         return T
 
-    def initialise(self, allowed: set | None = None) -> bool:
+    def _init_candidates(self, allowed: set | None) -> list[tuple[int, int]]:
+        """Pairs to try as the initial pair, best first: the `init_candidates` general pairs with most inliers, then
+        every general pair by inliers a homography does not explain (n_inliers * (1 - h_ratio)), then the planar
+        pairs in that order.
+
+        On long sequences the pairs with most inliers are all near neighbours, whose baseline is too small to
+        triangulate from (50 forward-facing views: not one of the ten had 50 points at 1.5 degrees); the share a
+        homography explains is high exactly there, so the second ranking reaches the pairs with parallax."""
         def ok(ij):
             return allowed is None or (ij[0] in allowed and ij[1] in allowed)
 
-        pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "general" and ok(ij)),
-                       reverse=True)
-        if not pairs:
-            pairs = sorted(((pm.n_inliers, ij) for ij, pm in self.corr.pairs.items() if pm.kind == "planar" and ok(ij)),
-                           reverse=True)
+        general = [(ij, pm) for ij, pm in self.corr.pairs.items() if pm.kind == "general" and ok(ij)]
+        planar = [(ij, pm) for ij, pm in self.corr.pairs.items() if pm.kind == "planar" and ok(ij)]
+        by_inliers = [ij for ij, _ in sorted(general, key=lambda kv: (-kv[1].n_inliers, kv[0]))]
+        by_parallax = [ij for ij, _ in sorted(general + planar,
+                                              key=lambda kv: (-kv[1].n_inliers * (1.0 - kv[1].h_ratio), kv[0]))]
+        # planar pairs (a homography explains most inliers) come last, by the same parallax ranking
+        by_parallax = [ij for ij in by_parallax if self.corr.pairs[ij].kind == "general"] + \
+                      [ij for ij in by_parallax if self.corr.pairs[ij].kind == "planar"]
+        return list(dict.fromkeys(by_inliers[: int(self.cfg["init_candidates"])] + by_parallax))
+
+    def _evaluate_init_pair(self, i: int, j: int):
+        """(score, b_from_a, median angle, n good points) of pair (i, j) as the initial pair, or a str: why not."""
+        pm = self.corr.pairs[(i, j)]
+        uv_i = self.corr.keypoints[i][pm.idx_i[pm.inliers]]
+        uv_j = self.corr.keypoints[j][pm.idx_j[pm.inliers]]
+        try:
+            T = self._relative_pose(i, j, uv_i, uv_j, pm.F)
+        except DegenerateError as exc:
+            return f"degenerate ({exc})"
+        P = np.stack([self.K[i] @ np.eye(3, 4), self.K[j] @ T[:3]])
+        X = triangulate_linear(P, np.stack([uv_i, uv_j]))
+        Xb = X @ T[:3, :3].T + T[:3, 3]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e_i = np.linalg.norm(X[:, :2] / X[:, 2:3] @ self.K[i][:2, :2].T + self.K[i][:2, 2] - uv_i, axis=1)
+            e_j = np.linalg.norm(Xb[:, :2] / Xb[:, 2:3] @ self.K[j][:2, :2].T + self.K[j][:2, 2] - uv_j, axis=1)
+        C = -T[:3, :3].T @ T[:3, 3]
+        r1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+        r2 = (X - C) / np.linalg.norm(X - C, axis=1, keepdims=True)
+        ang = np.degrees(np.arccos(np.clip(np.sum(r1 * r2, 1), -1, 1)))
+        good = (X[:, 2] > 0) & (Xb[:, 2] > 0) & (e_i < self.cfg["max_reproj_px"]) & (e_j < self.cfg["max_reproj_px"])
+        good &= ang >= self.cfg["min_tri_angle_deg"]
+        n_good = int(good.sum())
+        if n_good < self.cfg["init_min_points"]:
+            return (f"{n_good} points at >= {self.cfg['min_tri_angle_deg']:g} deg in front of both "
+                    f"(< init_min_points {self.cfg['init_min_points']})")
+        med = float(np.median(ang[good]))
+        score = n_good * min(1.0, med / self.cfg["init_angle_target_deg"])
+        return score, T, med, n_good
+
+    def initialise(self, allowed: set | None = None) -> bool:
+        """Choose and triangulate the initial pair among `allowed` views (None: all): the best score (points x
+        min(1, median angle / init_angle_target_deg)) among the first `init_candidates` acceptable candidates
+        in `_init_candidates` order, trying at most `init_max_tries` pairs. Returns False when none is acceptable;
+        `self.init_refusals` then says which pairs were tried and why each was refused."""
+        self.init_refusals = []
         best = None
-        for n_inl, (i, j) in pairs[: self.cfg["init_candidates"]]:
-            pm = self.corr.pairs[(i, j)]
-            uv_i = self.corr.keypoints[i][pm.idx_i[pm.inliers]]
-            uv_j = self.corr.keypoints[j][pm.idx_j[pm.inliers]]
-            try:
-                T = self._relative_pose(i, j, uv_i, uv_j, pm.F)
-            except DegenerateError:
+        n_ok = 0
+        candidates = self._init_candidates(allowed)
+        self.n_init_candidates = len(candidates)
+        k = int(self.cfg["init_candidates"])
+        for n_tried, (i, j) in enumerate(candidates):
+            if n_tried >= int(self.cfg["init_max_tries"]) or (n_ok >= k and n_tried >= k):
+                break
+            found = self._evaluate_init_pair(i, j)
+            if isinstance(found, str):
+                self.init_refusals.append(((i, j), found))
                 continue
-            P = np.stack([self.K[i] @ np.eye(3, 4), self.K[j] @ T[:3]])
-            X = triangulate_linear(P, np.stack([uv_i, uv_j]))
-            Xb = X @ T[:3, :3].T + T[:3, 3]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                e_i = np.linalg.norm(X[:, :2] / X[:, 2:3] @ self.K[i][:2, :2].T + self.K[i][:2, 2] - uv_i, axis=1)
-                e_j = np.linalg.norm(Xb[:, :2] / Xb[:, 2:3] @ self.K[j][:2, :2].T + self.K[j][:2, 2] - uv_j, axis=1)
-            C = -T[:3, :3].T @ T[:3, 3]
-            r1 = X / np.linalg.norm(X, axis=1, keepdims=True)
-            r2 = (X - C) / np.linalg.norm(X - C, axis=1, keepdims=True)
-            ang = np.degrees(np.arccos(np.clip(np.sum(r1 * r2, 1), -1, 1)))
-            good = (X[:, 2] > 0) & (Xb[:, 2] > 0) & (e_i < self.cfg["max_reproj_px"]) & (e_j < self.cfg["max_reproj_px"])
-            good &= ang >= self.cfg["min_tri_angle_deg"]
-            if good.sum() < self.cfg["init_min_points"]:
-                continue
-            med = float(np.median(ang[good]))
-            score = good.sum() * min(1.0, med / self.cfg["init_angle_target_deg"])
-            self.log(f"init candidate ({i},{j}): {n_inl} inliers, {good.sum()} points, median angle {med:.2f} deg")
+            n_ok += 1
+            score, T, med, n_good = found
+            self.log(f"init candidate ({i},{j}): {self.corr.pairs[(i, j)].n_inliers} inliers, {n_good} points, "
+                     f"median angle {med:.2f} deg")
             if best is None or score > best[0]:
                 best = (score, i, j, T, med)
         if best is None:
@@ -331,6 +371,48 @@ class IncrementalMapper:
         self._log_progress()
         self._global_refine(self.cfg["ba_max_nfev"])
         return True
+
+    def no_initial_pair_message(self) -> str:
+        """One line: why no initial pair was found (the pairs tried and each one's refusal, or why none was tried)."""
+        pairs = self.corr.pairs
+        n_verified = sum(pm.kind != "failed" for pm in pairs.values())
+        if not pairs:
+            return "sfm: no initial pair: the scene gave no image pairs with matches"
+        if n_verified == 0:
+            (i, j), pm = max(pairs.items(), key=lambda kv: kv[1].n_inliers)
+            return (f"sfm: no initial pair: none of the {len(pairs)} pairs passed two-view verification (most "
+                    f"inliers: ({i},{j}) with {pm.n_inliers}, min_pair_inliers {self.cfg['min_pair_inliers']})")
+        tried = "; ".join(f"({i},{j}) {why}" for (i, j), why in self.init_refusals)
+        more = self.n_init_candidates - len(self.init_refusals)
+        rest = f"; {more} more candidates not tried (init_max_tries {self.cfg['init_max_tries']})" if more > 0 else ""
+        return (f"sfm: no initial pair among {n_verified} verified pairs: tried {len(self.init_refusals)}: "
+                f"{tried}{rest}")
+
+    def unregistered_reasons(self) -> dict[int, str]:
+        """{view: why it is not in the model} for every unregistered view of the current model."""
+        reg = self.r.registered
+        reasons: dict[int, str] = {}
+        by_view: dict[int, list] = {}
+        for (i, j), pm in self.corr.pairs.items():
+            by_view.setdefault(i, []).append((j, pm))
+            by_view.setdefault(j, []).append((i, pm))
+        for img in map(int, np.flatnonzero(~reg)):
+            pairs = by_view.get(img, [])
+            verified = [(o, pm) for o, pm in pairs if pm.kind != "failed"]
+            if not verified:
+                best = max((pm.n_inliers for _, pm in pairs), default=0)
+                reasons[img] = (f"no verified pair (most inliers with any view: {best}, min_pair_inliers "
+                                f"{self.cfg['min_pair_inliers']})")
+            elif not any(reg[o] for o, _ in verified):
+                reasons[img] = (f"verified pairs only with unregistered views "
+                                f"{sorted(o for o, _ in verified)[:8]}")
+            elif img in self.r.refusals:
+                reasons[img] = self.r.refusals[img]
+            else:
+                c = len(self._correspondences_2d3d(img))
+                reasons[img] = (f"{c} 2D-3D matches to the model's points (< min_pnp_inliers "
+                                f"{self.cfg['min_pnp_inliers']})")
+        return reasons
 
     # -- registration ------------------------------------------------------------------------------
     def _correspondences_2d3d(self, img: int) -> np.ndarray:
@@ -374,14 +456,18 @@ class IncrementalMapper:
                         inl = new
             except DegenerateError as exc:
                 self.log(f"image {img}: PnP failed ({exc})")
+                self.r.refusals[img] = f"PnP failed on {len(sel)} 2D-3D matches ({exc})"
                 failed[img] = counts[img]
                 continue
             if inl.sum() < self.cfg["min_pnp_inliers"]:
                 self.log(f"image {img}: only {inl.sum()} PnP inliers of {len(sel)}")
+                self.r.refusals[img] = (f"{int(inl.sum())} PnP inliers of {len(sel)} 2D-3D matches (< min_pnp_inliers "
+                                        f"{self.cfg['min_pnp_inliers']})")
                 failed[img] = counts[img]
                 continue
             self.r.cam_from_world[img] = T
             self.r.registered[img] = True
+            self.r.refusals.pop(img, None)
             self.r.order.append(img)
             self.r.obs_active[sel[~inl]] = False
             self.r.obs_active[sel[inl]] = True
@@ -418,9 +504,7 @@ class IncrementalMapper:
             if best.registered.all():
                 break
         if best is None:
-            self.log("no initial pair found")
-            self._reset()
-            best = self.r
+            raise HarnessError(self.no_initial_pair_message())
         self.r = best
         return best
 

@@ -62,8 +62,10 @@ class SfMOptions(Options):
                                 "of its inliers", minimum=0.0, maximum=1.0)
     init_pose: str = option("five_point", "initial relative pose: five_point (cv2 USAC_MAGSAC E) | from_f "
                             "(E = K^T F K)", choices=("five_point", "from_f"))
-    init_candidates: int = option(10, "initial pair: the best-scoring of this many pairs with most inliers",
-                                  minimum=1)
+    init_candidates: int = option(10, "initial pair: the best-scoring of this many acceptable candidates (the pairs "
+                                  "with most inliers first, then by inliers a homography does not explain)", minimum=1)
+    init_max_tries: int = option(60, "initial pair: try at most this many candidate pairs, then fail naming them",
+                                 minimum=1)
     init_min_points: int = option(50, "an initial pair needs this many good triangulated points", minimum=0)
     init_angle_target_deg: float = option(8.0, "initial pair score = points * min(1, median angle / this) [deg]",
                                           minimum=1e-3)
@@ -160,9 +162,12 @@ class SfM(Method):
         }
         if "init_pair" in r.stats:
             stats["init_pair_i"], stats["init_pair_j"] = map(int, r.stats["init_pair"])
-        unreg = [i for i in range(n) if not r.registered[i]]
-        if unreg:
-            rec.log_text(f"sfm: unregistered images: {unreg}")
+        reasons = mapper.unregistered_reasons()
+        if reasons:
+            # which views were left and why: in the log and in the JSON's stats
+            stats["unregistered"] = {str(i): why for i, why in reasons.items()}
+            rec.log_text(f"sfm: {len(reasons)} of {n} views unregistered: "
+                         + "; ".join(f"{i}: {why}" for i, why in reasons.items()), level="WARN")
         rec.log_cameras(world_from_cam, inputs.K, inputs.sizes(), r.registered)
         rec.log_points(pts, cols)
         return MethodResult(world_from_cam, r.registered, points=pts, point_colors=cols, stats=stats,
