@@ -286,3 +286,32 @@ def test_stale_temporary_folders_are_swept(tmp_path):
         removed = sweep_stale(tmp_path)
         assert removed == [stale] and live.is_dir()
     assert not live.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_scene_smaller_than_the_method_needs_is_refused_before_anything_is_written(tmp_path):
+    """A one-image scene ran to "ok" before; the runner checks the method's declared minimum after loading."""
+    one = _fern_copy(tmp_path, "one")
+    np.save(one / "poses_bounds.npy", np.load(one / "poses_bounds.npy")[:1])
+    for folder in [p for p in one.iterdir() if p.is_dir()]:
+        for image in sorted(folder.iterdir())[1:]:
+            image.unlink()
+    out = tmp_path / "out"
+    with pytest.raises(HarnessError, match="sfm needs at least 2 images; scene .* has 1"):
+        runner.run(runner.RunRequest("sfm", f"llff:{one}", out_dir=out, device="cpu"))
+    assert _files(out) == []
+
+
+def test_ctrl_c_during_loading_says_nothing_was_written(toy, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from harness.app.cli import main
+
+    def interrupted_load(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(registry, "load_scene_resolved", interrupted_load)
+    out = CliRunner().invoke(main, ["run", "-m", "toy", "-d", "synthetic-forward", "--out", str(tmp_path),
+                                    *[a for k, v in TINY.items() for a in ("--set", f"{k}={v}")]])
+    assert out.exit_code == 130
+    assert "nothing was written" in out.stderr and "results written" not in out.stderr
+    assert _files(tmp_path) == []
