@@ -22,6 +22,10 @@ Matching rules (`match`), one per `PoseFile.match`:
 - "sorted" (LLFF without an image folder): row k is the k-th image of the scene in sorted-name order, as LLFF's
   imgs2poses wrote it; the row count must equal the scene's image count.
 Images that no entry matches are unregistered, as for any method; two entries that match one image are refused.
+
+Focal error (stats, where the file has intrinsics: COLMAP, nerfstudio, LLFF, harness .npz): over the matched images,
+with f = (fx + fy) / 2 in pixels of the scene's images (the file's K rescaled to them), `focal_err_rel_mean` and
+`focal_err_rel_max` of |f_file / f_scene - 1|, and `focal_err_px_mean` of |f_file - f_scene|.
 """
 
 from __future__ import annotations
