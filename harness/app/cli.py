@@ -158,40 +158,6 @@ def _print_run(results: dict) -> None:
 
 
 @main.command()
-@click.option("--methods", required=True, help="Comma-separated method names.")
-@click.option("--datasets", required=True, help="Comma-separated dataset names.")
-@click.option("--seeds", default="0", show_default=True, help="Comma-separated seeds.")
-@click.option("--jobs", "-j", default=1, show_default=True, type=int, help="Runs in parallel (processes).")
-@_common_run_options
-@user_errors
-def bench(methods, datasets, seeds, jobs, preset, sets, device, out_dir, data_root) -> None:
-    """Run a methods x datasets x seeds matrix and print a markdown table (mean ± std per cell)."""
-    from harness.app import bench as bench_mod
-    from harness.app.config import parse_overrides
-
-    _check_datasets_package()
-    try:
-        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    except ValueError:
-        raise HarnessError(f"--seeds {seeds}: expected comma-separated integers") from None
-    split = lambda s: [x.strip() for x in s.split(",") if x.strip()]  # noqa: E731
-
-    def progress(res: dict) -> None:
-        click.echo(f"  {res['dataset']:>20} {res['method']:<16} seed {res['seed']}: {res['status']}"
-                   f" {res['n_registered']}/{res['n_images']}"
-                   + (f" ate_rel={res['metrics']['ate_rel']:.3g}" if res.get("metrics", {}).get("ate_rel") is not None else "")
-                   + (f" ({res['error']})" if res.get("error") else ""), err=True)
-
-    results, table, bench_dir = bench_mod.bench(split(methods), split(datasets), seed_list, preset=preset,
-                                                overrides=parse_overrides(sets), jobs=jobs, out_dir=Path(out_dir),
-                                                data_root=data_root, device=device, progress=progress)
-    click.echo(table)
-    click.echo(f"\nbench written to {bench_dir} (table.md, results.json, one .rrd/.json/.npz per run)", err=True)
-    if any(r["status"] != "ok" for r in results):
-        sys.exit(1)
-
-
-@main.command()
 @click.argument("results", nargs=-1, required=True, type=click.Path())
 @user_errors
 def compare(results) -> None:
@@ -255,6 +221,9 @@ def train(what, preset, sets, seed, device, out_dir) -> None:
 from harness.app.commands.view import view as _view_command  # noqa: E402 - registered after the group exists
 
 main.add_command(_view_command)
+from harness.app.commands.bench import bench as _bench_command  # noqa: E402
+
+main.add_command(_bench_command)
 
 if __name__ == "__main__":
     main()
