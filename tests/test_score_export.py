@@ -419,3 +419,13 @@ def test_colmap_sub_models_the_largest_or_model_n_said_on_stderr_and_in_stats(ru
     assert "took COLMAP sub-model 1 (7 images; asked with model=N); others: 0: 8" in res.stderr
     assert scored["stats"]["colmap_model"] == "1" and scored["config"]["method"]["model"] == 1
     assert_same_metrics(runs["partial"], scored)
+
+
+def test_score_of_a_runs_own_files_gives_its_metrics(runs, tmp_path):
+    for which in ("full", "partial"):
+        run = runs[which]
+        for path in (Path(run["_json_path"]), Path(run["_json_path"]).with_suffix(".npz")):
+            scored, _ = do_score(path, tmp_path / "out", "--force")
+            assert scored["stats"]["poses_format"] == "harness" and scored["registered"] == run["registered"]
+            assert_same_metrics(run, scored)
+            assert scored["stats"]["focal_err_rel_mean"] == pytest.approx(FOCAL_OFF - 1, abs=1e-12)
