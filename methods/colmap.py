@@ -3,7 +3,9 @@
 Both share one front end: the scene's images are written as PNG to a temporary workspace, SIFT features are
 extracted on the CPU with the scene's known intrinsics (PINHOLE, one COLMAP camera per distinct K), all pairs
 are matched exhaustively with geometric verification, and the mapper runs with the intrinsics held fixed.
-The largest reconstruction is returned; images it does not contain are unregistered.
+The largest reconstruction is returned; images it does not contain are unregistered. The result carries its
+points' observations as `tracks` (point index, scene image index, u, v in harness pixels) and COLMAP's own model
+as text files in `artifacts` under "colmap_model/".
 
 Pixel convention: COLMAP puts the centre of the top-left pixel at (0.5, 0.5), the harness at (0, 0), so
 cx_colmap = cx + 0.5 (likewise cy) and COLMAP keypoints are shifted by -0.5 before they are logged.
@@ -208,13 +210,14 @@ class _ColmapBase(Method):
             result.time_s = dict(timer.times)
             return result
         recon = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
-        result = self._result_from_reconstruction(recon, index_of, inputs.K)
+        result = self._result_from_reconstruction(recon, index_of, inputs.K, workspace / "model_text")
         result.stats["n_models"] = len(models)
         result.stats["n_verified_pairs"] = int(n_pairs)
         result.time_s = dict(timer.times)
         return result
 
-    def _result_from_reconstruction(self, recon, index_of: dict[str, int], K_scene: np.ndarray) -> MethodResult:
+    def _result_from_reconstruction(self, recon, index_of: dict[str, int], K_scene: np.ndarray,
+                                    model_dir: Path) -> MethodResult:
         n = len(K_scene)
         world_from_cam = np.full((n, 4, 4), np.nan)
         registered = np.zeros(n, bool)
@@ -232,13 +235,40 @@ class _ColmapBase(Method):
         pts = list(recon.points3D.values())
         points = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
         colors = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
+        tracks = self._tracks(recon, pts, index_of)
         stats = {
             "mean_reproj_error_px": float(recon.compute_mean_reprojection_error()),
             "n_points": int(len(pts)),
             "mean_track_length": float(recon.compute_mean_track_length()) if pts else 0.0,
             "n_cameras": int(recon.num_cameras()),
         }
-        return MethodResult(world_from_cam, registered, K=K, points=points, point_colors=colors, stats=stats)
+        return MethodResult(world_from_cam, registered, K=K, points=points, point_colors=colors, tracks=tracks,
+                            stats=stats, artifacts=self._model_files(recon, model_dir))
+
+    @staticmethod
+    def _tracks(recon, pts: list, index_of: dict[str, int]) -> np.ndarray:
+        """(T, 4) rows (point index into `pts`, scene image index, u, v): every observation of every 3D point, in
+        the harness pixel convention (COLMAP's keypoints shifted by -0.5)."""
+        image_index = {image_id: index_of[image.name] for image_id, image in recon.images.items()
+                       if image.name in index_of}
+        keypoints = {image_id: np.array([p.xy for p in recon.images[image_id].points2D], dtype=np.float64).reshape(-1, 2)
+                     for image_id in image_index}
+        rows = []
+        for k, point in enumerate(pts):
+            for element in point.track.elements:
+                if element.image_id in image_index:
+                    u, v = keypoints[element.image_id][element.point2D_idx] - COLMAP_PIXEL_OFFSET
+                    rows.append((k, image_index[element.image_id], u, v))
+        return np.array(rows, dtype=np.float64).reshape(-1, 4)
+
+    @staticmethod
+    def _model_files(recon, folder: Path) -> dict[str, bytes]:
+        """COLMAP's own model as text ({"colmap_model/cameras.txt": bytes, images.txt, points3D.txt and whatever
+        else Reconstruction.write_text writes, e.g. rigs.txt and frames.txt}): COLMAP's pixel convention, images
+        named by scene index (00000.png is the scene's image 0). Written through `folder` (inside the workspace)."""
+        folder.mkdir()
+        recon.write_text(str(folder))
+        return {f"colmap_model/{p.name}": p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
 
     def _log_keypoints(self, pycolmap, db_path: Path, index_of: dict[str, int], rec) -> None:
         """The first `n_keypoint_images` images' SIFT keypoints over their images (harness pixel convention)."""

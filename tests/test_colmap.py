@@ -113,6 +113,32 @@ def test_synthetic_scene_all_registered_and_accurate(cls, synthetic_scene, tmp_p
 
 
 @pytest.mark.parametrize("cls", METHODS)
+def test_tracks_reproject_and_model_files_are_kept(cls, synthetic_scene):
+    """tracks: every observation of every point (harness pixels), within a few px of its point's projection;
+    artifacts: COLMAP's own text model, readable by pycolmap, with the same number of points."""
+    result = run_on_scene(cls.create("fast"), synthetic_scene)
+    tracks = result.tracks
+    assert tracks.shape[1] == 4 and len(tracks) >= 2 * len(result.points)
+    point, image = tracks[:, 0].astype(int), tracks[:, 1].astype(int)
+    assert set(point) == set(range(len(result.points))) and result.registered[image].all()
+    cam_from_world = invert_pose(result.world_from_cam[image])
+    p = np.einsum("mij,mj->mi", cam_from_world[:, :3, :3], result.points[point]) + cam_from_world[:, :3, 3]
+    uv = np.einsum("mij,mj->mi", result.K[image], p)
+    e = np.linalg.norm(uv[:, :2] / uv[:, 2:3] - tracks[:, 2:4], axis=1)
+    assert np.median(e) < 1.0 and np.percentile(e, 99) < 4.0
+    names = set(result.artifacts)
+    assert {"colmap_model/cameras.txt", "colmap_model/images.txt", "colmap_model/points3D.txt"} <= names
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as folder:
+        for name, data in result.artifacts.items():
+            (Path(folder) / Path(name).name).write_bytes(data)
+        model = pycolmap.Reconstruction(folder)
+    assert model.num_points3D() == len(result.points) and model.num_reg_images() == result.registered.sum()
+
+
+@pytest.mark.parametrize("cls", METHODS)
 def test_same_seed_gives_same_poses(cls, synthetic_scene):
     # All cores: image ids must not depend on thread timing (they did before images were imported first).
     a = run_on_scene(cls.create("fast", seed=3), synthetic_scene)

@@ -128,6 +128,28 @@ def test_cv2_estimators_follow_the_seed():
         assert np.abs(T - T_true).max() < 1e-6
 
 
+def _track_reprojection_errors(res, K):
+    """Pixel distance between each track row's (u, v) and its point projected into its (registered) image."""
+    tracks = res.tracks
+    point, image = tracks[:, 0].astype(int), tracks[:, 1].astype(int)
+    assert res.registered[image].all() and point.max() < len(res.points)
+    cam_from_world = invert_pose(res.world_from_cam[image])
+    p = np.einsum("mij,mj->mi", cam_from_world[:, :3, :3], res.points[point]) + cam_from_world[:, :3, 3]
+    uv = np.einsum("mij,mj->mi", K[image], p)
+    return np.linalg.norm(uv[:, :2] / uv[:, 2:3] - tracks[:, 2:4], axis=1)
+
+
+def test_sfm_tracks_reproject_onto_their_points():
+    scene = _matches_scene(noise=0.5, outlier_frac=0.2, seed=2)
+    res = run_on_scene(SfM.create("default"), scene)
+    assert res.tracks.shape[1] == 4 and res.tracks.dtype == np.float64
+    # every point is seen at least twice; every observation kept lies within the filter's max_reproj_px
+    assert np.all(np.bincount(res.tracks[:, 0].astype(int), minlength=len(res.points)) >= 2)
+    e = _track_reprojection_errors(res, scene.K)
+    assert e.max() < SfM.resolve("default").max_reproj_px and np.median(e) < 1.0
+    assert len(res.point_colors) == len(res.points)
+
+
 def test_sfm_unregistrable_view_is_reported_not_raised():
     scene = _matches_scene(n_views=5, isolated_view=True)
     res = run_on_scene(SfM.create("default"), scene)

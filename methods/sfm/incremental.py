@@ -541,6 +541,15 @@ class IncrementalMapper:
         first[self.tracks.obs_track[::-1]] = np.arange(len(self.tracks.obs_track))[::-1]
         return self.r.points[ok], self.obs_color[first[ok]]
 
+    def point_tracks(self) -> np.ndarray:
+        """The observations behind `point_cloud`: (T, 4) float64 rows (index into point_cloud's points, image index,
+        u, v pixels), the active observations in registered views of every triangulated point."""
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        dense = np.cumsum(has_pt) - 1  # track id -> row of point_cloud()
+        sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
+        return np.column_stack([dense[t.obs_track[sel]], t.obs_image[sel], self.obs_uv[sel]]).astype(np.float64)
+
     def _sizes(self) -> list[tuple[int, int]]:
         """(width, height) per image: the images' own, else twice the principal point."""
         if self.images is not None:

@@ -170,8 +170,8 @@ class SfM(Method):
                          + "; ".join(f"{i}: {why}" for i, why in reasons.items()), level="WARN")
         rec.log_cameras(world_from_cam, inputs.K, inputs.sizes(), r.registered)
         rec.log_points(pts, cols)
-        return MethodResult(world_from_cam, r.registered, points=pts, point_colors=cols, stats=stats,
-                            time_s=dict(timer.times))
+        return MethodResult(world_from_cam, r.registered, points=pts, point_colors=cols, tracks=mapper.point_tracks(),
+                            stats=stats, time_s=dict(timer.times))
 
     def _log_matches(self, inputs, corr, rec) -> None:
         """The `n_log_pairs` pairs with most inliers: raw matches and RANSAC inliers (methods.sfm.visual)."""
