@@ -247,25 +247,34 @@ def test_pycolmap_own_writer_scores_the_same_as_the_run(runs, tmp_path):
 @pytest.mark.real_data
 @pytest.mark.slow
 def test_colmap_model_of_a_fern_run_written_by_pycolmap_scores_the_same(tmp_path):
-    """`harness run --method colmap --dataset fern`, its model written by pycolmap's Reconstruction.write (the model
-    the run keeps in its .files folder where it keeps one, else the run's COLMAP export read by pycolmap), scored
-    on fern: the same metrics."""
+    """`harness run --method colmap --dataset fern`; the model it keeps in its .files folder and its COLMAP export,
+    each read and written again by pycolmap's own Reconstruction.write, scored on fern: the run's metrics."""
     from tests.conftest import require_data
 
     pycolmap = pytest.importorskip("pycolmap")
     require_data("nerf_llff_data/fern")
     run = runner.run(runner.RunRequest(method="colmap", dataset="fern", out_dir=tmp_path / "runs", device="cpu"))
     assert run["status"] == "ok", run["error"]
-    kept = [p.parent for p in Path(run.get("files", tmp_path / "none")).rglob("images.*")] if run.get("files") else []
-    source = kept[0] if kept else Path(do_export(run, "colmap", "-o", tmp_path / "exported"))
-    model = pycolmap.Reconstruction(str(source))
-    (tmp_path / "pycolmap").mkdir()
-    model.write(str(tmp_path / "pycolmap"))
-    js = tmp_path / "scored.json"
-    res = invoke(score, ["--dataset", "fern", "--poses", tmp_path / "pycolmap", "--out", tmp_path / "out",
-                         "--json", js])
-    assert res.exit_code == 0, res.output + res.stderr
-    assert_same_metrics(run, json.loads(js.read_text()))
+    names = [str(n) for n in npz(run)["image_names"]]
+    models = {"exported": do_export(run, "colmap", "-o", tmp_path / "exported")}
+    if run.get("files"):
+        models.update(kept=next(Path(run["files"]).rglob("images.txt")).parent)
+    for label, source in models.items():
+        model = pycolmap.Reconstruction(str(source))
+        for image in model.images.values():
+            # the kept model names images by scene index (00000.png is image 0): give them the scene's names
+            if image.name not in names and re.fullmatch(r"\d+\.png", image.name):
+                image.name = names[int(image.name.split(".")[0])]
+        written = tmp_path / f"pycolmap-{label}"
+        written.mkdir()
+        model.write(str(written))
+        js = tmp_path / f"{label}.json"
+        res = invoke(score, ["--dataset", "fern", "--poses", written, "--out", tmp_path / "out",
+                             "--json", js, "--name", f"external:colmap-{label}"])
+        assert res.exit_code == 0, res.output + res.stderr
+        scored = json.loads(js.read_text())
+        assert_same_metrics(run, scored)
+        assert scored["stats"]["colmap_files"] == "binary" and scored["stats"]["focal_err_rel_max"] < 1e-9
 
 
 # --------------------------------------------------------------------------------------------------
