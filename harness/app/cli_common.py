@@ -52,3 +52,21 @@ def check_datasets_package() -> None:
     check_datasets_package()
 
 
+def print_run(results: dict) -> None:
+    """The lines `harness run` (and `harness score`) print for one run: status, metrics, stats, files, a table row."""
+    from harness.app.tables import markdown_table
+
+    status = results["status"]
+    line = f"{results['method']} on {results['dataset']}: {status}, registered {results['n_registered']}/{results['n_images']}"
+    if results.get("error"):
+        line += f" ({results['error']})"
+    click.echo(line)
+    metrics = {k: v for k, v in results.get("metrics", {}).items() if v is not None}
+    if metrics:
+        click.echo("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()))
+    stats = {k: v for k, v in results.get("stats", {}).items() if isinstance(v, (int, float))}
+    if stats:
+        click.echo("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
+    click.echo(f"  time: {results['time_s'].get('total', 0):.1f} s; recording: {results['recording']}; json: {results['_json_path']}")
+    if status == "ok" and metrics:
+        click.echo(markdown_table([results]))

@@ -96,7 +96,7 @@ def default_name(path: Path) -> str:
 def score(dataset, poses_path, fmt, name, sets, out_dir, data_root, json_path, force) -> None:
     """Score poses from another tool's file like a method run: results JSON, .npz, .rrd and a table row."""
     from harness.app import formats, registry, runner
-    from harness.app.cli import _print_run
+    from harness.app.cli_common import print_run
     from harness.app.config import parse_overrides, split_overrides
 
     overrides = parse_overrides(sets)
@@ -128,6 +128,6 @@ def score(dataset, poses_path, fmt, name, sets, out_dir, data_root, json_path, f
     for note in method_cls.matched.notes:
         click.echo(note, err=True)
     results = runner.run(prepared)
-    _print_run(results)
+    print_run(results)
     if results["status"] != "ok":
         raise SystemExit(1)
