@@ -224,6 +224,9 @@ main.add_command(_view_command)
 from harness.app.commands.bench import bench as _bench_command  # noqa: E402
 
 main.add_command(_bench_command)
+from harness.app.commands.sweep import sweep as _sweep_command  # noqa: E402
+
+main.add_command(_sweep_command)
 
 if __name__ == "__main__":
     main()

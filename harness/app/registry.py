@@ -56,6 +56,19 @@ register_method("nerf", "methods.nerf.method:Nerf", "NeRF with poses frozen (kno
 register_method("sfm", "methods.sfm.method:SfM", "classical incremental SfM written here (SIFT or given matches, 5-/8-point, PnP, sparse BA; preset seed = course pipeline)")
 
 
+def _register_extra_methods(spec: str) -> None:
+    """Methods from outside the package, for every process of a run (tests, a Ray cluster's workers):
+    HARNESS_EXTRA_METHODS="name=module:Class,..."; each target must be importable where the run executes."""
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        name, sep, target = item.partition("=")
+        if not sep or not name.strip() or ":" not in target:
+            raise HarnessError(f"HARNESS_EXTRA_METHODS: '{item}' is not name=module:Class")
+        register_method(name.strip(), target.strip(), f"extra method {target.strip()} (HARNESS_EXTRA_METHODS)")
+
+
+_register_extra_methods(os.environ.get("HARNESS_EXTRA_METHODS", ""))
+
+
 LLFF_SOURCE = "download nerf_llff_data.zip from the NeRF authors' Google Drive (see README 'Datasets') and unpack it under the data root"
 BLENDER_SOURCE = "download nerf_synthetic.zip from the NeRF authors' Google Drive (see README 'Datasets') and unpack it under the data root"
 STRECHA_SOURCE = "Strecha et al. CVPR 2008 multi-view benchmark (EPFL CVLab); lay out as strecha/<scene>/images_4 + gt_dense_cameras"
