@@ -95,7 +95,7 @@ def test_synthetic_scene_all_registered_and_accurate(cls, synthetic_scene, tmp_p
         from rerun.chunk import RrdReader
 
         entities = {c.entity_path for c in RrdReader(tmp_path / f"{cls.name}.rrd").stream()}
-        for entity in [f"/world/{cls.name}/points", f"/world/{cls.name}/cam_0", "/metrics/reproj_error_px", "/images/0/keypoints"]:
+        for entity in [f"/raw/{cls.name}/points", f"/raw/{cls.name}/cameras", "/metrics/reproj_error_px", "/images/0/keypoints"]:
             assert entity in entities, sorted(entities)
     n = len(synthetic_scene.images)
     assert result.registered.all(), f"{cls.name}: registered {result.registered.sum()}/{n}"

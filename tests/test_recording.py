@@ -61,9 +61,10 @@ def write_small_recording(path: Path | None, n_steps: int = 7, **kwargs) -> Reco
     with rec:
         rec.log_config({"n_features": 500, "init": "identity"})
         rec.log_scene(scene)
+        sizes = [scene.image_size(i) for i in range(scene.n_images)]
         for i in range(scene.n_images):
             rec.set_frame(i)
-            rec.log_camera(i, scene.world_from_cam[i], scene.K[i], scene.image_size(i))
+            rec.log_cameras(scene.world_from_cam, scene.K, sizes, np.arange(scene.n_images) <= i)
         uv = np.random.default_rng(1).uniform(0, 40, (30, 2))
         rec.log_keypoints(0, uv)
         log_matches(rec, 0, 1, scene.images[0], scene.images[1], uv, uv + 3.0, np.arange(30) % 3 > 0, "ransac")
@@ -77,7 +78,7 @@ def write_small_recording(path: Path | None, n_steps: int = 7, **kwargs) -> Reco
             estimate = scene.world_from_cam.copy()
             estimate[1:, :3, 3] += 0.01 * s
             registered = np.array([True, True, s > 2])
-            rec.log_cameras(estimate, scene.K, [scene.image_size(i) for i in range(3)], registered)
+            rec.log_cameras(estimate, scene.K, sizes, registered)
         rec.log_points(scene.points, np.full((50, 3), 200, np.uint8))
         rec.log_image("render/0/rgb", scene.images[0])
         rec.log_depth("render/0/depth", np.full((48, 64), 3.0, np.float32))
@@ -92,23 +93,28 @@ def test_layout_and_timelines(tmp_path):
     rows = read_rrd_rows(path)
     for entity in [
         "world", "world/gt/cam_0", "world/gt/cam_2", "world/gt/trajectory", "world/gt/points",
-        "world/sfm/cam_1", "world/sfm/trajectory", "world/sfm/points",
+        "world/sfm/aligned/cameras", "world/sfm/aligned/errors", "world/sfm/aligned/trajectory",
+        "raw", "raw/sfm/cameras", "raw/sfm/trajectory", "raw/sfm/points",
         "images/0", "images/2", "images/0/keypoints", "matches/0_1", "matches/0_1/ransac", "matches/0_1/raw",
         "flow/0_1", "flow/0_1/arrows", "flow/0_1/image", "render/0/rgb", "render/0/depth",
         "metrics/loss", "log", "config", "summary",
     ]:  # fmt: skip
         assert entity in rows, f"{entity} missing; have {sorted(rows)}"
-    assert rows["world"] == {"static": 1}
+    assert rows["world"] == {"static": 1} and rows["raw"] == {"static": 1}
     assert rows["world/gt/cam_0"].get("static") == 1 and "frame" not in rows["world/gt/cam_0"]
     assert rows["images/0"] == {"static": 1}
     assert rows["metrics/loss"]["step"] == 7
-    # frame timeline: one row from log_camera (frame 1) + 7 from log_cameras.
-    assert rows["world/sfm/cam_1"]["frame"] == 1 + 7
-    assert rows["world/sfm/cam_1"]["step"] == 7
-    # cam_2 (logged by log_camera) is unregistered for s <= 2: one Clear at s=0, then 4 registered steps.
-    assert rows["world/sfm/cam_2"]["step"] == 1 + 4
-    assert rows["world/sfm/trajectory"]["step"] == 7
+    # the method's frame: one row per estimate, all cameras in it (3 along frame, then 7 along step; frame is sticky)
+    assert rows["raw/sfm/cameras"]["frame"] == 3 + 7
+    assert rows["raw/sfm/cameras"]["step"] == 7
+    # the comparison needs 3 registered cameras: frame 2; then a Clear at step 0 (cam_2 unregistered for s <= 2)
+    # and the 4 steps with all three
+    assert rows["world/sfm/aligned/cameras"]["frame"] == 1 + 1 + 4
+    assert rows["world/sfm/aligned/cameras"]["step"] == 1 + 4
+    assert rows["world/sfm/aligned/errors"]["step"] == 1 + 4
+    assert rows["raw/sfm/trajectory"]["step"] == 7
     assert rows["matches/0_1"] == {"static": 1}  # side-by-side image once per pair
+    assert not [e for e in rows if e.startswith("world/sfm/cam_") or e.startswith("raw/sfm/cam_")]
 
 
 def test_blueprint_is_in_the_file(tmp_path):
@@ -337,3 +343,147 @@ def test_relative_pose_view(tmp_path):
     summary = probe.summary()
     assert summary["pairs"][0][:2] == [0, 1] and summary["pair_rot_err_deg_mean"] == pytest.approx(
         np.degrees(0.01), rel=1e-3)
+
+
+# --- the comparison view ----------------------------------------------------------------------------
+
+
+def _last_column(path, entity, column):
+    """The last row's value of `column` (e.g. "LineStrips3D:strips") at `entity`, as Python lists."""
+    from rerun.chunk import RrdReader
+
+    value = None
+    for c in RrdReader(path).stream():
+        if c.entity_path.lstrip("/") != entity:
+            continue
+        batch = c.to_record_batch()
+        if column in batch.schema.names:
+            rows = [v for v in batch.column(batch.schema.names.index(column)).to_pylist() if v is not None]
+            value = rows[-1] if rows else value
+    return value
+
+
+def _result(scene, registered, noise_cam=None, points=None, tracks=None):
+    """A MethodResult: the reference poses through a Sim(3) (rotated, scaled by 2, shifted), camera `noise_cam` off."""
+    from harness.core.geometry import apply_sim3_to_poses, so3_exp
+    from harness.core.method import MethodResult
+
+    R = so3_exp(np.array([0.3, -0.2, 0.5]))
+    est = apply_sim3_to_poses(scene.world_from_cam, R, np.array([1.0, 2.0, 3.0]), 2.0)
+    if noise_cam is not None:
+        est[noise_cam, :3, 3] += 0.5
+    if points is not None:
+        points = 2.0 * points @ R.T + np.array([1.0, 2.0, 3.0])
+    return MethodResult(est, np.asarray(registered, bool), points=points, tracks=tracks)
+
+
+def test_comparison_of_a_run_that_logged_no_frame(tmp_path):
+    """colmap, glomap and the NeRF family log no camera along `frame`: log_comparison logs the final estimate along
+    it in image order, raw and aligned; the aligned centres land on the reference; far points are left out of the
+    comparison; points without colours take them from the images at their tracks."""
+    from harness.app.recording import frustum_strips
+
+    scene = fake_scene(n=6)
+    registered = np.array([True, True, False, True, True, True])
+    points = np.concatenate([scene.points[:10], [[500.0, 0.0, 0.0]]])  # the last one is an outlier
+    tracks = np.array([[0, 2, 10.0, 20.0], [0, 3, 5.0, 5.0], [1, 4, 63.0, 47.0]])  # point, image, u, v
+    result = _result(scene, registered, points=points, tracks=tracks)
+    path = tmp_path / "run.rrd"
+    with Recorder(path, method="colmap") as rec:
+        rec.log_scene(scene)
+        rec.log_cameras(result.world_from_cam, scene.K, [scene.image_size(i) for i in range(6)], registered)
+        rec.log_comparison(scene, result)
+        assert rec.timeline() == "frame"
+    rows = read_rrd_rows(path)
+    # 5 registered images: one row per registered image along frame, each with the images up to it
+    assert rows["raw/colmap/cameras"]["frame"] == 5 and rows["world/colmap/aligned/cameras"]["frame"] == 5
+    assert rows["world/colmap/aligned/errors"]["frame"] == 5
+    strips = np.asarray(_last_column(path, "world/colmap/aligned/cameras", "LineStrips3D:strips"), np.float64)
+    assert strips.shape == (5, 13, 3)
+    np.testing.assert_allclose(strips[:, 1], scene.world_from_cam[registered, :3, 3], atol=1e-4)  # the apexes
+    expected = frustum_strips(scene.world_from_cam[registered], scene.K[registered], [(64, 48)] * 5,
+                              rec._gt_plane_distance)
+    np.testing.assert_allclose(strips, expected, atol=1e-4)
+    aligned_points = np.asarray(_last_column(path, "world/colmap/aligned/points", "Points3D:positions"))
+    assert len(aligned_points) == 10  # the outlier is not in the comparison...
+    np.testing.assert_allclose(aligned_points, scene.points[:10], atol=1e-4)
+    assert len(_last_column(path, "raw/colmap/points", "Points3D:positions")) == 11  # ...but stays in its frame
+    colors = _last_column(path, "raw/colmap/points", "Points3D:colors")
+    rgba = lambda c: [(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255]  # noqa: E731 - Rerun packs RGBA in a u32
+    assert rgba(colors[0]) == list(scene.images[2][20, 10]) and rgba(colors[1]) == list(scene.images[4][47, 63])
+    assert rgba(colors[2]) == [128, 128, 128]  # no observation: grey
+
+
+def test_error_segments_are_coloured_by_each_cameras_error(tmp_path):
+    from harness.app.recording import error_colors
+
+    scene = fake_scene(n=6)
+    result = _result(scene, np.ones(6, bool), noise_cam=4)
+    path = tmp_path / "run.rrd"
+    with Recorder(path, method="sfm") as rec:
+        rec.log_scene(scene)
+        rec.set_frame(5)
+        rec.log_cameras(result.world_from_cam, scene.K, [scene.image_size(i) for i in range(6)])
+    segments = np.asarray(_last_column(path, "world/sfm/aligned/errors", "LineStrips3D:strips"), np.float64)
+    assert segments.shape == (6, 2, 3)
+    np.testing.assert_allclose(segments[:, 0], scene.world_from_cam[:, :3, 3], atol=1e-5)  # from the reference
+    lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
+    assert lengths.argmax() == 4 and lengths[4] > 2 * np.delete(lengths, 4).max()  # least squares spreads it
+    green, red = error_colors(np.array([1e-4, 1.0]))
+    assert green[1] > 150 and green[0] < 100 and red[0] > 200 and red[1] < 100
+    colors = _last_column(path, "world/sfm/aligned/errors", "LineStrips3D:colors")
+    assert (colors[4] >> 24) & 255 > 200  # the camera that is off: red
+
+
+def test_unordered_scenes_draw_no_trajectory(tmp_path):
+    """Blender's views are an unordered set: a line through them in index order is a tangle, so none is drawn."""
+    scene = fake_scene(n=5)
+    scene.provenance = Provenance(format="blender", path="", pose_quality="exact")
+    path = tmp_path / "run.rrd"
+    with Recorder(path, method="barf") as rec:
+        rec.log_scene(scene)
+        rec.set_step(0)
+        rec.log_cameras(scene.world_from_cam, scene.K, [scene.image_size(i) for i in range(5)])
+        assert rec.timeline() == "step"  # cameras along step only: the viewer opens on step
+        rec.log_comparison(scene, _result(scene, np.ones(5, bool)))
+        assert rec.timeline() == "step"
+    rows = read_rrd_rows(path)
+    assert not [e for e in rows if e.endswith("trajectory")], sorted(rows)
+    assert "world/barf/aligned/cameras" in rows and rows["raw/barf/cameras"]["frame"] == 5  # frame exists too
+
+
+def test_time_panel_is_bound_to_a_timeline_with_data(tmp_path):
+    """No timeline is named in the layout before anything temporal exists; `frame` once the comparison logged it."""
+    scene = fake_scene(n=4)
+    with Recorder(tmp_path / "run.rrd", method="colmap") as rec:
+        rec.log_scene(scene)
+        assert rec.timeline() is None
+        rec.log_text("no time set")
+        assert rec.timeline() is None
+        rec.log_comparison(scene, _result(scene, np.ones(4, bool)))
+        assert rec.timeline() == "frame"
+    with Recorder(tmp_path / "sfm.rrd", method="sfm") as rec:
+        rec.log_scene(scene)
+        rec.set_step(3)  # bundle adjustment along step, cameras along frame (and step): frame wins
+        rec.log_scalar("ba_cost", 1.0)
+        rec.set_frame(0)
+        rec.log_cameras(scene.world_from_cam, scene.K, [scene.image_size(i) for i in range(4)])
+        assert rec.timeline() == "frame"
+
+
+def test_view_geometry():
+    from harness.app.recording import frustum_strips, points_near_cameras, view_eye
+
+    scene = fake_scene(n=8)  # a ring at height 1 around the origin, z up
+    eye = view_eye(scene.world_from_cam)
+    assert eye["eye_up"] @ np.array([0, 0, 1.0]) > 0.9  # up from the cameras, not Rerun's -y
+    assert eye["position"][2] > 2.0  # seen from above
+    K = scene.K[0]
+    strip = frustum_strips(np.eye(4)[None], K[None], [(64, 48)], 2.0)[0]
+    np.testing.assert_allclose(strip[1], 0.0)  # apex at the centre
+    corner = strip[0]  # the top-left pixel corner at depth 2
+    np.testing.assert_allclose(corner[2], 2.0)
+    np.testing.assert_allclose((K @ (corner / corner[2]))[:2], [0.0, 0.0], atol=1e-9)
+    pts = np.array([[0, 0, 0], [1, 1, 0], [0, 1, 1], [1e4, 0, 0], [np.nan, 0, 0]], float)
+    np.testing.assert_array_equal(points_near_cameras(pts, scene.world_from_cam[:, :3, 3]),
+                                  [True, True, True, False, False])

@@ -1,28 +1,45 @@
-"""Rerun recordings of a run: one entity layout for every method (DESIGN.md "Recording layout").
+"""Rerun recordings of a run: one entity layout for every method (docs/design.md "Recording layout").
 
 A `Recorder` wraps one explicit `rerun.RecordingStream` (never the global stream, never a viewer) that
 streams to a .rrd file as it goes. `Recorder(None, ...)` is a no-op on every call, so methods can log
 unconditionally.
 
-Layout (entity paths; `<m>` is the method name):
+What a person sees first is the comparison: the reference cameras and, in the same frame, the estimate
+Sim(3)-aligned onto them (cameras, trajectory, points), with a segment from each reference centre to its estimated
+centre coloured by that camera's error. The method's own frame has a 3D view of its own. Layout (`<m>` is the
+method name):
 
     world                         ViewCoordinates.RDF, static (world axes follow the OpenCV camera convention)
     world/gt/cam_<i>              reference camera: Transform3D (parent-from-child = world_from_cam) + Pinhole, static
-    world/gt/trajectory           LineStrips3D through the reference camera centres, static
-    world/<m>/cam_<i>             estimated camera at the current time (frame/step)
-    world/<m>/trajectory          LineStrips3D through the registered estimated centres, current time
-    world/<m>/<name>              Points3D (default name "points"), current time
+    world/gt/trajectory           LineStrips3D through the reference centres in capture order, static; sequences only
+    world/gt/points               the scene's reference points (synthetic scenes), static
+    world/<m>/aligned/cameras     the estimate Sim(3)-aligned onto the reference (align_sim3, as ate_rel): one
+                                  LineStrips3D frustum per registered camera, at the time of each estimate
+    world/<m>/aligned/errors      LineStrips3D reference centre -> aligned centre per camera, coloured by its error
+    world/<m>/aligned/trajectory  the aligned centres in capture order; sequences only
+    world/<m>/aligned/points      the final points, aligned, within a robust radius of the cameras, at the end
+    raw                           ViewCoordinates.RDF, static
+    raw/<m>/cameras               the estimate in the method's own frame (frusta), at the current time
+    raw/<m>/trajectory            its centres in capture order; sequences only
+    raw/<m>/<name>                Points3D in the method's frame (default name "points"), current time
     images/<i>                    input image, JPEG (EncodedImage), static
     images/<i>/<name>             Points2D overlay (keypoints), current time
-    matches/<i>_<j>               side-by-side image i | j, JPEG, static (logged once per pair)
-    matches/<i>_<j>/<stage>       LineStrips2D i -> j (green inliers, red outliers, yellow if unknown)
-    flow/<i>_<j>                  flow as an HSV colour JPEG (hue = direction, value = magnitude)
-    flow/<i>_<j>/arrows           Arrows2D on a coarse grid;  flow/<i>_<j>/image: optional source image
     render/...                    whatever `log_image` / `log_depth` get (JPEG or raw Image, DepthImage)
-    metrics/<name>                Scalars at the current time
+    metrics/<name>                Scalars at the current time (metrics/eval/...: the runner's probe)
     log                           TextLog
     config                        TextDocument (markdown JSON), static
     summary                       TextDocument with the result metrics, static
+The method families add their own views through `log`, `log_image`, `log_camera_at` and `add_view`
+(methods/sfm/visual.py: matches/; methods/flow/visual.py: flow/, pair/; methods/nerf/visual.py: render/).
+
+Estimated cameras are drawn as line frusta, all cameras of one estimate in one LineStrips3D row: one chunk per
+estimate instead of one per camera (a chunk costs ~4 KB on disk whatever it holds; per-camera Pinhole entities made a
+6000-step NeRF run 25 MB). Frusta are `FRUSTUM_FRACTION` of the RMS spread of the reference centres deep (of the
+estimate's own spread in the raw view), and have a small triangle on the image's top edge (which way is up).
+
+Sequences: the reference and estimated trajectories are drawn only where the capture order means something (the
+formats in `ORDERED_FORMATS`: synthetic walks and orbits, LLFF, Strecha and Middlebury rings); Blender's 100 views of
+nerf_synthetic and the course's matches folders are unordered sets, where a line through them is a tangle.
 
 With `overlay=True` (benches) the per-method 2D entities get the method inserted so that several runs written
 with one recording id do not collide: metrics/<m>/<name>, images/<i>/<m>/<name>, matches/<m>/<i>_<j>/...,
@@ -31,7 +48,10 @@ The input images and world/gt stay shared (they are identical across runs).
 
 Timelines: `frame` (image index / registration order) and `step` (optimiser iteration), both sequences, set with
 `set_frame` / `set_step` and sticky until changed. Rerun also adds its own `log_time` timeline. Rerun keeps the
-current time per thread: log from the thread that called set_frame/set_step.
+current time per thread: log from the thread that called set_frame/set_step. Every run ends up with data on `frame`:
+a method that logged no camera along it (colmap, glomap, the NeRF family) gets its final estimate logged along
+`frame` in image order by `log_comparison`. The default blueprint binds the time panel to the timeline the method's
+cameras moved along (`step` for the NeRF family, else `frame`), and never to a timeline without data.
 
 Saving: `RecordingStream.save(path)` is called before anything is logged, so the SDK's file sink streams each
 batch (micro-batches of ~200 ms) straight to the final path; there is no temporary file. After `flush()` the file
@@ -42,8 +62,8 @@ message: the viewer and `rerun rrd print` still read everything before it, RrdRe
 `repair_rrd(src, dst)` rewrites the readable part.
 
 Blueprint: sent with `send_blueprint(..., make_active=True, make_default=True)` at the end of `log_scene()` (so an
-interrupted run opens with the 3D view, image grid and metrics) and again in `close()` with every view logged by
-then (flow/matches/render tabs); the viewer uses the last one. Each costs ~50-100 KB of file.
+interrupted run opens with the comparison view, image grid and metrics) and again in `close()` with every view logged
+by then (flow/matches/render tabs); the viewer uses the last one. Each costs ~50-100 KB of file.
 
 Rerun stores float32: numbers read back from a .rrd are for looking at; metrics come from the .npz.
 
@@ -51,10 +71,11 @@ rerun 0.41 calls used: RecordingStream(application_id=, recording_id=), .save(pa
 .log(path, archetype, static=), .send_blueprint(blueprint, make_active=True, make_default=True), .flush(),
 .disconnect(); archetypes ViewCoordinates.RDF, Transform3D(translation=, mat3x3=,
 relation=TransformRelation.ParentFromChild), Pinhole(image_from_camera=, resolution=, camera_xyz=,
-image_plane_distance=, color=, line_width=), LineStrips3D, Points3D, EncodedImage(contents=, media_type=), Image,
-DepthImage(meter=), Points2D, LineStrips2D, Arrows2D(origins=, vectors=), Scalars, TextLog(level=),
-TextDocument(media_type=), Clear(recursive=False); rerun.blueprint Blueprint/Horizontal/Vertical/Tabs/Grid/
-Spatial3DView/Spatial2DView/TimeSeriesView/TextLogView/TextDocumentView/TimePanel(timeline=).
+image_plane_distance=, color=, line_width=), LineStrips3D(radii=, colors=), Points3D, EncodedImage(contents=,
+media_type=), Image, DepthImage(meter=), Points2D, Scalars, TextLog(level=), TextDocument(media_type=),
+Clear(recursive=False); rerun.blueprint Blueprint/Horizontal/Vertical/Tabs/Grid/Spatial3DView(eye_controls=,
+line_grid=)/Spatial2DView/TimeSeriesView/TextLogView/TextDocumentView/TimePanel(timeline=, state=)/BlueprintPanel/
+SelectionPanel, EyeControls3D(position=, look_target=, eye_up=), LineGrid3D(plane=).
 """
 
 from __future__ import annotations
@@ -74,6 +95,16 @@ APPLICATION_ID = "pose-harness"
 JPEG_QUALITY = 85
 # At most this many 2D views per blueprint tab (a 190-pair flow run would otherwise open 190 views).
 MAX_VIEWS_PER_TAB = 24
+# Frustum depth as a fraction of the RMS spread of the camera centres: visible, not overlapping.
+FRUSTUM_FRACTION = 0.15
+# A final estimate logged along `frame` after the fact (methods that logged none) takes at most this many rows.
+MAX_FRAME_ROWS = 20
+# Capture order means something for these Provenance.format values (see the module docstring).
+ORDERED_FORMATS = frozenset({"synthetic", "llff", "strecha", "middlebury"})
+# Error segments: green at <= 0.1% of the reference spread, yellow at ~1%, red at >= 10% (log scale).
+ERROR_COLOR_RANGE = (1e-3, 1e-1)
+# Aligned points are shown within this many times the median distance of the points from the cameras' centre.
+POINT_RADIUS_MEDIANS = 3.0
 
 GT_COLOR = (150, 150, 150)
 _METHOD_PALETTE = [
@@ -92,6 +123,11 @@ def method_color(method: str) -> tuple[int, int, int]:
 def entity_part(name: str) -> str:
     """`name` made safe as one entity-path component (anything but [A-Za-z0-9_-.] becomes '_')."""
     return _ENTITY_PART.sub("_", str(name)) or "_"
+
+
+def is_ordered(provenance: Any) -> bool:
+    """True when the scene's images are a sequence (capture order means something), from Provenance.format."""
+    return getattr(provenance, "format", None) in ORDERED_FORMATS
 
 
 # --------------------------------------------------------------------------------------------------
@@ -127,17 +163,145 @@ def _as_rgb_uint8(image: np.ndarray, allow_grey: bool = False) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+# --------------------------------------------------------------------------------------------------
+# Pure geometry of the 3D views (no Rerun)
+
+
+def camera_spread(centres: np.ndarray) -> float:
+    """RMS distance of the finite camera centres (N, 3) from their mean (0 for fewer than 2)."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    c = c[np.isfinite(c).all(axis=1)]
+    if len(c) < 2:
+        return 0.0
+    return float(np.sqrt(np.mean(np.sum((c - c.mean(axis=0)) ** 2, axis=1))))
+
+
 def plane_distance_for(centres: np.ndarray, default: float = 1.0) -> float:
-    """Frustum depth for drawing cameras: 15% of the RMS spread of the camera centres (N, 3) about their mean.
+    """Frustum depth for drawing cameras: FRUSTUM_FRACTION (15%) of the RMS spread of the centres (N, 3), less for
+    more than 20 cameras (x sqrt(20 / N): 100 cameras on a dome would otherwise overlap).
 
     Keeps frusta visible but not overlapping whatever the scene's units. `default` for < 2 distinct centres.
     """
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    spread = camera_spread(c)
+    crowd = min(1.0, float(np.sqrt(20.0 / max(len(c), 1))))
+    return FRUSTUM_FRACTION * crowd * spread if spread > 1e-9 else default
+
+
+# Pixel corners of the image (top-left, top-right, bottom-right, bottom-left) and the tip of the "up" triangle, as
+# fractions of (width, height); the polyline visits apex and corners so that one strip draws the whole frustum:
+# every apex-corner edge, the image rectangle, and the triangle on the top edge.
+_FRUSTUM_PIXELS = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, -0.3]])
+_FRUSTUM_PATH = [0, "apex", 1, 2, "apex", 3, 0, 1, 2, 3, 0, 4, 1]
+
+
+def frustum_strips(world_from_cam: np.ndarray, K: np.ndarray, sizes_wh: np.ndarray, depth: float) -> np.ndarray:
+    """Camera frusta as polylines: (M, 13, 3) world points, one strip per camera.
+
+    world_from_cam: (M, 4, 4) OpenCV axes; K: (M, 3, 3) pixels; sizes_wh: (M, 2) (width, height); depth: distance
+    of the drawn image plane from the centre, in world units."""
+    poses = np.asarray(world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
+    Ks = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(poses), 3, 3))
+    wh = np.asarray(sizes_wh, dtype=np.float64).reshape(-1, 2)
+    uv = _FRUSTUM_PIXELS[None] * wh[:, None, :]  # (M, 5, 2)
+    fx, fy, cx, cy = Ks[:, 0, 0, None], Ks[:, 1, 1, None], Ks[:, 0, 2, None], Ks[:, 1, 2, None]
+    cam = np.stack([(uv[..., 0] - cx) / fx * depth, (uv[..., 1] - cy) / fy * depth,
+                    np.full(uv.shape[:2], float(depth))], axis=-1)  # (M, 5, 3) in camera coordinates
+    pts = np.einsum("mij,mkj->mki", poses[:, :3, :3], cam) + poses[:, None, :3, 3]
+    apex = poses[:, None, :3, 3]
+    return np.concatenate([apex if k == "apex" else pts[:, k : k + 1] for k in _FRUSTUM_PATH], axis=1)
+
+
+def error_colors(relative_errors: np.ndarray) -> np.ndarray:
+    """(M,) errors as fractions of the reference spread -> (M, 3) uint8: green, yellow, red on a log scale over
+    ERROR_COLOR_RANGE (non-finite: red)."""
+    e = np.asarray(relative_errors, dtype=np.float64)
+    lo, hi = np.log10(ERROR_COLOR_RANGE[0]), np.log10(ERROR_COLOR_RANGE[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (np.log10(np.maximum(e, 1e-12)) - lo) / (hi - lo)
+    x = np.where(np.isfinite(x), np.clip(x, 0.0, 1.0), 1.0)
+    green, yellow, red = np.array([40, 200, 60.0]), np.array([240, 210, 40.0]), np.array([230, 40, 40.0])
+    lower = green + (yellow - green) * np.clip(2 * x, 0, 1)[:, None]
+    upper = yellow + (red - yellow) * np.clip(2 * x - 1, 0, 1)[:, None]
+    return np.where((x <= 0.5)[:, None], lower, upper).round().astype(np.uint8)
+
+
+def colors_from_tracks(n_points: int, tracks: np.ndarray | None, images: list[np.ndarray]) -> np.ndarray | None:
+    """Point colours (n_points, 3) uint8 sampled from the images at each point's first observation.
+
+    tracks: (T, 4) rows (point index, image index, u, v) in pixels (MethodResult.tracks), or None. Points without an
+    observation are grey; None when there are no tracks."""
+    if tracks is None or n_points == 0:
+        return None
+    t = np.asarray(tracks, dtype=np.float64).reshape(-1, 4)
+    t = t[np.isfinite(t).all(axis=1)]
+    if len(t) == 0:
+        return None
+    colors = np.full((n_points, 3), 128, np.uint8)
+    point = t[:, 0].astype(np.int64)
+    keep = (point >= 0) & (point < n_points)
+    t, point = t[keep], point[keep]
+    _, first = np.unique(point, return_index=True)  # one observation per point
+    for p, i, u, v in t[first]:
+        image = np.asarray(images[int(i)]) if 0 <= int(i) < len(images) else None
+        if image is None:
+            continue
+        h, w = image.shape[:2]
+        x, y = int(np.clip(round(u), 0, w - 1)), int(np.clip(round(v), 0, h - 1))
+        pixel = image[y, x]
+        colors[int(p)] = _as_rgb_uint8(np.asarray(pixel).reshape(1, 1, -1))[0, 0]
+    return colors
+
+
+def points_near_cameras(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(M,) bool: finite points within POINT_RADIUS_MEDIANS x their median distance from the cameras' centre, or
+    within three camera spreads of it (a scene that surrounds the cameras). Drops the far outliers that would
+    otherwise set the 3D view's bounds."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    finite = np.isfinite(pts).all(axis=1)
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     c = c[np.isfinite(c).all(axis=1)]
-    if len(c) < 2:
-        return default
-    spread = float(np.sqrt(np.mean(np.sum((c - c.mean(axis=0)) ** 2, axis=1))))
-    return 0.15 * spread if spread > 1e-9 else default
+    if not finite.any() or len(c) == 0:
+        return finite
+    d = np.linalg.norm(pts - c.mean(axis=0), axis=1)
+    radius = max(POINT_RADIUS_MEDIANS * float(np.median(d[finite])), 3.0 * camera_spread(c))
+    return finite & (d <= radius)
+
+
+def view_eye(world_from_cam: np.ndarray) -> dict | None:
+    """Where the comparison view's eye starts, from the reference cameras (N, 4, 4): a dict of position,
+    look_target and eye_up (world coordinates), or None for fewer than 2 finite cameras.
+
+    Up is the cameras' mean image-up direction (-y of the OpenCV camera), so Blender's z-up world stands upright
+    too. Forward-facing captures (the cameras look one way) are seen from behind, above and beside the cameras;
+    rings and orbits from above at an angle. The distance frames the cameras with their frusta."""
+    poses = np.asarray(world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
+    poses = poses[np.isfinite(poses).reshape(len(poses), -1).all(axis=1)]
+    if len(poses) < 2:
+        return None
+    centres = poses[:, :3, 3]
+    centre = centres.mean(axis=0)
+    spread = camera_spread(centres)
+    if spread < 1e-9:
+        return None
+    up = -poses[:, :3, 1].mean(axis=0)
+    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 else np.array([0.0, -1.0, 0.0])
+    forward = poses[:, :3, 2].mean(axis=0)
+    forward = forward - up * float(forward @ up)  # horizontal part: a dome of cameras looking down has little
+    facing = float(np.linalg.norm(forward))
+    if facing < 1e-6:
+        forward = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+    forward /= np.linalg.norm(forward)
+    side = np.cross(forward, up)
+    distance = 3.5 * spread
+    if facing > 0.5:  # forward-facing: behind, above and beside the cameras, looking a little past them
+        direction = -0.7 * forward + 0.55 * up + 0.45 * side
+        target = centre + forward * spread
+    else:  # a ring or an orbit: from above at ~50 degrees
+        direction = -0.6 * forward + 0.8 * up
+        target = centre
+    direction /= np.linalg.norm(direction)
+    return {"position": target + direction * distance, "look_target": target, "eye_up": up}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -226,11 +390,11 @@ class Recorder:
     """Logs one run of one method to a .rrd file in the shared layout (see the module docstring).
 
     path:          the .rrd to write (parent folders are created), or None to discard everything cheaply.
-    method:        method name, used as the namespace `world/<method>/...` (must not be "gt").
+    method:        method name, used as the namespace `world/<method>/...`, `raw/<method>/...` (must not be "gt").
     recording_id:  Rerun recording id; runs given the same id overlay when their files are opened together
                    (benches). Default: a fresh uuid4.
     overlay:       also namespace the 2D/metric entities by method (see module docstring); for benches.
-    blueprint:     send the default blueprint (3D view, image/flow/matches/render tabs, metrics time series).
+    blueprint:     send the default blueprint (comparison view, own-frame view, 2D tabs, metrics, scores).
 
     Poses are `world_from_cam` (4, 4) float64, OpenCV axes; K (3, 3) in pixels; sizes are (width, height).
     Use as a context manager or call `close()`; both are safe to repeat.
@@ -254,14 +418,21 @@ class Recorder:
         self._blueprint = blueprint
         self._stream: Any = None
         self._rr: Any = None
+        # the reference, from log_scene (the recorder is the runner's: it draws the comparison, never scores)
+        self._reference: np.ndarray | None = None
         self._gt_plane_distance: float | None = None
-        self._est_plane_distance: float | None = None
-        self._logged_cams: set[int] = set()
-        self._logged_named: dict[str, set[int]] = {}
+        self._gt_spread = 0.0
+        self._ordered = False
+        self._eye: dict | None = None  # the comparison view's eye (from the reference)
+        self._raw_eye: dict | None = None  # the own-frame view's (from the final estimate)
         self._seen: set[str] = set()
+        self._drawn: set[str] = set()  # temporal drawings (cameras, trajectories, error segments) now shown
         self._views: dict[str, list[str]] = {}  # blueprint tab -> 2D view origins, in first-logged order
         self._views3d: dict[str, list[str]] = {}  # tab -> origins of extra 3D views (the relative-pose view)
-        self._used_step = False
+        self._time: set[str] = set()  # timelines set so far (set_time is sticky)
+        self._data_timelines: set[str] = set()  # timelines something temporal was logged on
+        self._metric_timelines: set[str] = set()
+        self._camera_timelines: set[str] = set()  # timelines the method's own log_cameras calls were on
         self._has_documents = False
         if self.path is None:
             return
@@ -274,6 +445,7 @@ class Recorder:
         # Attach the file sink before logging anything: data logged earlier would only reach a memory buffer.
         self._stream.save(self.path)
         self._stream.log("world", rr.ViewCoordinates.RDF, static=True)
+        self._stream.log("raw", rr.ViewCoordinates.RDF, static=True)
 
     # --- lifetime -------------------------------------------------------------------------------
 
@@ -311,63 +483,50 @@ class Recorder:
     def set_frame(self, i: int) -> None:
         """Set the `frame` timeline (image index or registration order) for what is logged next."""
         if self._stream is not None:
+            self._time.add("frame")
             self._stream.set_time("frame", sequence=int(i))
 
     def set_step(self, s: int) -> None:
         """Set the `step` timeline (optimiser iteration) for what is logged next."""
         if self._stream is not None:
-            self._used_step = True
+            self._time.add("step")
             self._stream.set_time("step", sequence=int(s))
+
+    def _log(self, entity: str, *archetypes: Any, static: bool = False) -> None:
+        """Every log goes through here, so the blueprint knows which timelines hold data."""
+        if not static:
+            self._data_timelines |= self._time
+        self._stream.log(entity, *archetypes, static=static)
 
     # --- 3D -------------------------------------------------------------------------------------
 
     def log_scene(self, scene: Any) -> None:
-        """Log a harness.core.scene.Scene: reference cameras + trajectory (if any) and the input images, all static."""
+        """Log a harness.core.scene.Scene: reference cameras, trajectory (sequences only) and points if any, and the
+        input images, all static. Keeps the reference poses for the comparison view (see log_cameras)."""
         if self._stream is None:
             return
         rr = self._rr
+        self._ordered = is_ordered(getattr(scene, "provenance", None))
         if scene.world_from_cam is not None:
             poses = np.asarray(scene.world_from_cam, dtype=np.float64)
             centres = poses[:, :3, 3]
+            self._reference = poses
+            self._gt_spread = camera_spread(centres)
             self._gt_plane_distance = plane_distance_for(centres)
+            self._eye = view_eye(poses)
             for i in range(scene.n_images):
-                self.log_camera_at(
-                    f"world/gt/cam_{i}", poses[i], scene.K[i], scene.image_size(i),
-                    self._gt_plane_distance, GT_COLOR, static=True,
-                )  # fmt: skip
+                if np.isfinite(poses[i]).all():
+                    self.log_camera_at(f"world/gt/cam_{i}", poses[i], scene.K[i], scene.image_size(i),
+                                       self._gt_plane_distance, GT_COLOR, static=True)
             finite = np.isfinite(centres).all(axis=1)
-            if finite.sum() >= 2:
-                self._stream.log(
-                    "world/gt/trajectory", rr.LineStrips3D([centres[finite]], colors=[GT_COLOR]), static=True
-                )
+            if self._ordered and finite.sum() >= 2:
+                self._log("world/gt/trajectory", rr.LineStrips3D([centres[finite]], colors=[GT_COLOR]), static=True)
         if getattr(scene, "points", None) is not None and len(scene.points):
-            self._stream.log("world/gt/points", rr.Points3D(np.asarray(scene.points), colors=[GT_COLOR]), static=True)
+            self._log("world/gt/points", rr.Points3D(np.asarray(scene.points), colors=[GT_COLOR]), static=True)
         for i, image in enumerate(scene.images):
-            self._stream.log(f"images/{i}", _encoded(rr, image), static=True)
+            self._log(f"images/{i}", _encoded(rr, image), static=True)
             self._add_view("images", f"images/{i}")
         self._send_blueprint()
-
-    def log_camera(
-        self,
-        i: int,
-        world_from_cam: np.ndarray,
-        K: np.ndarray,
-        size_wh: tuple[int, int],
-        *,
-        image_plane_distance: float | None = None,
-    ) -> None:
-        """Log estimated camera i at `world/<method>/cam_<i>` at the current time. Non-finite poses are skipped.
-
-        image_plane_distance: frustum depth; default: from the last `log_cameras` spread, else the reference's.
-        """
-        if self._stream is None:
-            return
-        pose = np.asarray(world_from_cam, dtype=np.float64)
-        if not np.isfinite(pose).all():
-            return
-        d = image_plane_distance or self._est_plane_distance or self._gt_plane_distance or 1.0
-        self.log_camera_at(f"world/{self.method}/cam_{int(i)}", pose, K, size_wh, d, method_color(self.method))
-        self._logged_cams.add(int(i))
 
     def log_cameras(
         self,
@@ -377,70 +536,146 @@ class Recorder:
         registered: np.ndarray | None = None,
         *,
         image_plane_distance: float | None = None,
-        name: str | None = None,
     ) -> None:
-        """Log all estimated cameras and `world/<method>/trajectory` at the current time.
+        """Log the current estimate at the current time: its cameras in the method's frame (`raw/<method>`) and,
+        when the scene's reference is known (log_scene) and >= 3 images are registered, Sim(3)-aligned onto the
+        reference with the error segments (`world/<method>/aligned`).
 
-        name: log under `world/<method>/<name>/` instead (the runner logs the final estimate aligned to the
-        reference as `aligned`, beside the method's own-frame cameras).
-
-        world_from_cam: (N, 4, 4); K: (N, 3, 3) or (3, 3) shared; sizes_wh: N (width, height);
-        registered: (N,) bool (default: poses that are finite). Cameras logged before and now unregistered are
-        cleared so the viewer does not keep showing a stale estimate.
+        world_from_cam: (N, 4, 4); K: (N, 3, 3) or (3, 3) shared; sizes_wh: N (width, height); registered: (N,)
+        bool (default: poses that are finite). Each call replaces the whole estimate (unregistered cameras vanish).
+        image_plane_distance: frustum depth in the method's frame (default: from its camera spread).
         """
         if self._stream is None:
             return
-        rr = self._rr
+        self._camera_timelines |= self._time
+        self._log_estimate(world_from_cam, K, list(sizes_wh), registered, image_plane_distance)
+
+    def _log_estimate(self, world_from_cam: np.ndarray, K: np.ndarray, sizes: list, registered: np.ndarray | None,
+                      image_plane_distance: float | None = None, sim3: tuple | None = None) -> None:
+        """Raw and aligned frusta, trajectories and error segments of one estimate (see log_cameras). sim3: the
+        alignment (R, t, s) to use instead of fitting one to `registered` (a final estimate shown in parts)."""
         poses = np.asarray(world_from_cam, dtype=np.float64)
         n = len(poses)
         Ks = np.asarray(K, dtype=np.float64)
         Ks = np.broadcast_to(Ks, (n, 3, 3)) if Ks.ndim == 2 else Ks
-        sizes = list(sizes_wh)
         ok = np.isfinite(poses).reshape(n, -1).all(axis=1)
         if registered is not None:
             ok &= np.asarray(registered, dtype=bool)
-        centres = poses[:, :3, 3]
-        self._est_plane_distance = image_plane_distance or plane_distance_for(
-            centres[ok], default=self._gt_plane_distance or 1.0
-        )
-        color = method_color(self.method)
-        base = f"world/{self.method}" if name is None else f"world/{self.method}/{entity_part(name)}"
-        logged = self._logged_cams if name is None else self._logged_named.setdefault(base, set())
-        for i in range(n):
-            entity = f"{base}/cam_{i}"
-            if ok[i]:
-                self.log_camera_at(entity, poses[i], Ks[i], sizes[i], self._est_plane_distance, color)
-                logged.add(i)
-            elif i in logged:
-                self._stream.log(entity, rr.Clear(recursive=False))
-                logged.discard(i)
-        if ok.sum() >= 2:
-            self._stream.log(f"{base}/trajectory", rr.LineStrips3D([centres[ok]], colors=[color]))
-        else:
-            self._stream.log(f"{base}/trajectory", rr.Clear(recursive=False))
+        wh = np.asarray(sizes, dtype=np.float64).reshape(n, 2)
+        depth = image_plane_distance or plane_distance_for(poses[ok, :3, 3], default=self._gt_plane_distance or 1.0)
+        self._log_frusta(f"raw/{self.method}", poses, Ks, wh, ok, depth)
+        if self._reference is None or len(self._reference) != n:
+            return
+        base = f"world/{self.method}/aligned"
+        both = ok & np.isfinite(self._reference).reshape(n, -1).all(axis=1)
+        if sim3 is None and both.sum() >= 3:
+            from harness.core.metrics import align_sim3
 
-    def log_comparison(self, scene: Any, result: Any) -> None:
-        """The final estimate (a MethodResult) Sim(3)-aligned onto the scene's reference cameras, at
-        `world/<method>/aligned`, so it overlays `world/gt`. Needs at least 3 registered images."""
-        if self._stream is None or result.registered.sum() < 3:
+            try:
+                sim3 = align_sim3(poses, self._reference, both)
+            except (ValueError, np.linalg.LinAlgError):  # degenerate (all centres on one point)
+                sim3 = None
+        if sim3 is None:  # too few cameras to align: the comparison shows none of this estimate
+            for part in ("cameras", "trajectory", "errors"):
+                self._clear(f"{base}/{part}")
             return
         from harness.core.geometry import apply_sim3_to_poses
-        from harness.core.metrics import align_sim3
 
-        R, t, s = align_sim3(result.world_from_cam, scene.world_from_cam, result.registered)
-        aligned = apply_sim3_to_poses(result.world_from_cam, R, t, s)
+        aligned = apply_sim3_to_poses(np.where(np.isfinite(poses), poses, 0.0), *sim3)
+        self._log_frusta(base, aligned, Ks, wh, both, self._gt_plane_distance or depth)
+        if both.any():
+            ref_c, est_c = self._reference[both, :3, 3], aligned[both, :3, 3]
+            rel = np.linalg.norm(est_c - ref_c, axis=1) / max(self._gt_spread, 1e-12)
+            self._draw(f"{base}/errors", self._rr.LineStrips3D(np.stack([ref_c, est_c], axis=1),
+                                                              colors=error_colors(rel),
+                                                              radii=self._rr.components.Radius.ui_points(2.5)))
+        else:
+            self._clear(f"{base}/errors")
+
+    def _log_frusta(self, base: str, poses: np.ndarray, K: np.ndarray, wh: np.ndarray, ok: np.ndarray,
+                    depth: float) -> None:
+        """`base`/cameras (one frustum strip per camera in `ok`) and `base`/trajectory (sequences, >= 2 cameras)."""
+        rr = self._rr
+        color = method_color(self.method)
+        if ok.any():
+            strips = frustum_strips(poses[ok], K[ok], wh[ok], depth)
+            self._draw(f"{base}/cameras", rr.LineStrips3D(strips, colors=[color],
+                                                          radii=rr.components.Radius.ui_points(1.5)))
+        else:
+            self._clear(f"{base}/cameras")
+        if self._ordered and ok.sum() >= 2:
+            self._draw(f"{base}/trajectory", rr.LineStrips3D([poses[ok, :3, 3]], colors=[color]))
+        else:
+            self._clear(f"{base}/trajectory")
+
+    def _draw(self, entity: str, archetype: Any) -> None:
+        """Log a temporal drawing at `entity` and remember it (so that `_clear` knows there is one to clear)."""
+        self._drawn.add(entity)
+        self._log(entity, archetype)
+
+    def _clear(self, entity: str) -> None:
+        """Clear `entity` from the current time on, if something was drawn there (a Clear of nothing costs a chunk)."""
+        if entity in self._drawn:
+            self._drawn.discard(entity)
+            self._log(entity, self._rr.Clear(recursive=False))
+
+    def log_comparison(self, scene: Any, result: Any) -> None:
+        """The final estimate (a harness.core.method.MethodResult) in both 3D views, after scoring (the runner).
+
+        A run that logged no camera along `frame` (colmap, glomap, the NeRF family) gets its final estimate logged
+        along `frame` in image order (at most MAX_FRAME_ROWS rows), so every run can be scrubbed along `frame`.
+        The points go to the method's frame and, Sim(3)-aligned (align_sim3 over the registered images, the
+        alignment of ate_rel) and within a robust radius of the cameras, to the comparison; coloured by the
+        method, else from the images at their tracks (MethodResult.tracks), else in the method's colour."""
+        if self._stream is None:
+            return
+        rr = self._rr
+        poses = np.asarray(result.world_from_cam, dtype=np.float64)
+        registered = np.asarray(result.registered, dtype=bool) & np.isfinite(poses).reshape(len(poses), -1).all(1)
         sizes = [scene.image_size(i) for i in range(scene.n_images)]
         K = result.K if result.K is not None else scene.K
-        self.log_cameras(aligned, K, sizes, result.registered, name="aligned")
+        self._raw_eye = view_eye(poses[registered])
+        sim3 = None
+        if self._reference is not None and registered.sum() >= 3:
+            from harness.core.metrics import align_sim3
+
+            try:
+                sim3 = align_sim3(poses, self._reference, registered)
+            except (ValueError, np.linalg.LinAlgError):
+                sim3 = None
+        if "frame" not in self._camera_timelines and registered.any():
+            order = np.flatnonzero(registered)
+            ranks = np.unique(np.linspace(0, len(order) - 1, min(len(order), MAX_FRAME_ROWS)).round().astype(int))
+            for k in ranks:
+                self.set_frame(int(k))
+                upto = np.zeros(len(poses), bool)
+                upto[order[: k + 1]] = True
+                self._log_estimate(poses, K, sizes, upto, sim3=sim3)
+        else:
+            self._log_estimate(poses, K, sizes, registered, sim3=sim3)
+        if result.points is None or len(result.points) == 0:
+            return
+        points = np.asarray(result.points, dtype=np.float64).reshape(-1, 3)
+        colors = result.point_colors
+        if colors is None:
+            colors = colors_from_tracks(len(points), getattr(result, "tracks", None), scene.images)
+        self.log_points(points, colors)
+        if sim3 is not None:
+            R, t, s = sim3
+            aligned = s * points @ R.T + t
+            keep = points_near_cameras(aligned, self._reference[registered, :3, 3])
+            cols = [method_color(self.method)] if colors is None else np.asarray(colors, np.uint8).reshape(-1, 3)[keep]
+            self._log(f"world/{self.method}/aligned/points", rr.Points3D(aligned[keep], colors=cols))
 
     def log_points(self, points: np.ndarray, colors: np.ndarray | None = None, name: str = "points") -> None:
-        """Log 3D points (M, 3) with optional (M, 3) uint8 RGB colours at `world/<method>/<name>`, current time."""
+        """Log 3D points (M, 3) in the method's frame with optional (M, 3) uint8 RGB colours at
+        `raw/<method>/<name>`, current time."""
         if self._stream is None:
             return
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         keep = np.isfinite(pts).all(axis=1)
         cols = None if colors is None else np.asarray(colors, dtype=np.uint8).reshape(-1, 3)[keep]
-        self._stream.log(f"world/{self.method}/{name}", self._rr.Points3D(pts[keep], colors=cols))
+        self._log(f"raw/{self.method}/{entity_part(name)}", self._rr.Points3D(pts[keep], colors=cols))
 
     def log_camera_at(
         self,
@@ -458,7 +693,7 @@ class Recorder:
             return
         rr = self._rr
         w, h = size_wh
-        self._stream.log(
+        self._log(
             entity,
             # world_from_cam maps camera coordinates into the parent (world) frame: parent-from-child.
             rr.Transform3D(
@@ -474,6 +709,8 @@ class Recorder:
                 color=color,
                 line_width=rr.components.Radius.ui_points(1.5) if static else rr.components.Radius.ui_points(2.0),
             ),
+            # no axis triad at each camera: with tens of cameras the triads hide the frusta and error segments
+            rr.TransformAxes3D(0.0),
             static=static,
         )
 
@@ -497,7 +734,7 @@ class Recorder:
             archetype = self._rr.EncodedImage(contents=encode_jpeg(image), media_type="image/jpeg", **style)
         else:
             archetype = self._rr.Image(_as_rgb_uint8(image, allow_grey=True), **style)
-        self._stream.log(entity, archetype, static=static)
+        self._log(entity, archetype, static=static)
         if view:
             self._add_view(tab or entity.split("/")[0], entity)
 
@@ -508,7 +745,7 @@ class Recorder:
         entity = self._namespaced(entity)
         d = np.asarray(depth, dtype=np.float32).squeeze()
         d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
-        self._stream.log(entity, self._rr.DepthImage(d, meter=meter))
+        self._log(entity, self._rr.DepthImage(d, meter=meter))
         self._add_view(entity.split("/")[0], entity)
 
     def log_keypoints(
@@ -519,7 +756,7 @@ class Recorder:
             return
         entity = f"images/{int(i)}/{self.method}/{name}" if self.overlay else f"images/{int(i)}/{name}"
         cols = None if colors is None else np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-        self._stream.log(entity, self._rr.Points2D(np.asarray(uv, dtype=np.float32).reshape(-1, 2), colors=cols))
+        self._log(entity, self._rr.Points2D(np.asarray(uv, dtype=np.float32).reshape(-1, 2), colors=cols))
 
     # --- scalars and text -----------------------------------------------------------------------
 
@@ -528,20 +765,21 @@ class Recorder:
         if self._stream is None:
             return
         entity = f"metrics/{self.method}/{name}" if self.overlay else f"metrics/{name}"
-        self._stream.log(entity, self._rr.Scalars(float(value)))
+        self._metric_timelines |= self._time
+        self._log(entity, self._rr.Scalars(float(value)))
 
     def log_text(self, message: str, level: str = "INFO") -> None:
         """Log one line to the `log` TextLog at the current time (level: TRACE/DEBUG/INFO/WARN/ERROR/CRITICAL)."""
         if self._stream is None:
             return
-        self._stream.log("log", self._rr.TextLog(str(message), level=str(level).upper()))
+        self._log("log", self._rr.TextLog(str(message), level=str(level).upper()))
 
     def log_config(self, config: dict) -> None:
         """Log the resolved config as a static markdown TextDocument at `config`."""
         if self._stream is None:
             return
         text = "```json\n" + json.dumps(config, indent=2, sort_keys=True, default=str) + "\n```\n"
-        self._stream.log("config", self._rr.TextDocument(text, media_type=self._rr.MediaType.MARKDOWN), static=True)
+        self._log("config", self._rr.TextDocument(text, media_type=self._rr.MediaType.MARKDOWN), static=True)
         self._has_documents = True
 
     def log_result_summary(self, metrics: dict) -> None:
@@ -553,7 +791,7 @@ class Recorder:
             shown = f"{value:.6g}" if isinstance(value, float) else ("–" if value is None else str(value))
             lines.append(f"| {key} | {shown} |")
         document = self._rr.TextDocument("\n".join(lines) + "\n", media_type=self._rr.MediaType.MARKDOWN)
-        self._stream.log("summary", document, static=True)
+        self._log(self._namespaced("summary"), document, static=True)
         self._has_documents = True
         self.log_text("result: " + ", ".join(f"{k}={v}" for k, v in metrics.items()))
 
@@ -565,7 +803,7 @@ class Recorder:
         The escape hatch for the method families' own views (methods/<family>/visual.py)."""
         if self._stream is None:
             return
-        self._stream.log(entity, *archetypes, static=static)
+        self._log(entity, *archetypes, static=static)
 
     @property
     def color(self) -> tuple[int, int, int]:
@@ -605,35 +843,93 @@ class Recorder:
         if origin not in origins:
             origins.append(origin)
 
-    def build_blueprint(self) -> Any:
-        """The default blueprint for what has been logged so far (rerun.blueprint.Blueprint)."""
-        import rerun.blueprint as rrb
+    def timeline(self) -> str | None:
+        """The timeline the viewer opens on: `step` when the method's cameras moved along step only (the NeRF
+        family), else `frame` if it has data, else `step` if it has data, else None (nothing temporal yet)."""
+        if "step" in self._camera_timelines and "frame" not in self._camera_timelines:
+            return "step"
+        for name in ("frame", "step"):
+            if name in self._data_timelines:
+                return name
+        return None
 
-        tabs = []
-        for tab, origins in self._views.items():
-            views = [rrb.Spatial2DView(origin=o, name=o) for o in origins[:MAX_VIEWS_PER_TAB]]
-            tabs.append(rrb.Grid(contents=views, name=tab))
-        for tab, origins in self._views3d.items():
-            tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in origins], name=tab))
-        tabs.append(rrb.TextLogView(origin="log", name="log"))
-        if self._has_documents:
-            documents = [rrb.TextDocumentView(origin=o, name=o) for o in ("config", "summary")]
-            tabs.append(rrb.Vertical(contents=documents, name="config"))
-        left = rrb.Vertical(
-            rrb.Spatial3DView(origin="world", name="world"),
-            rrb.TimeSeriesView(origin="metrics", name="metrics"),
-            row_shares=[3, 1],
-        )
-        return rrb.Blueprint(
-            rrb.Horizontal(left, rrb.Tabs(contents=tabs), column_shares=[3, 2]),
-            rrb.TimePanel(timeline="step" if self._used_step else "frame"),
-        )
+    def build_blueprint(self) -> Any:
+        """The default blueprint for what has been logged so far (rerun.blueprint.Blueprint).
+
+        Left: the comparison (reference and aligned estimate; the method's own frame where there is no reference)
+        above the scores and, when the chosen timeline has metrics, their time series. Right: tabs with the
+        method's own frame, the images and the families' views, the log and the config. The time panel is bound to
+        `timeline()` (never to a timeline without data)."""
+        timeline = self.timeline()
+        return comparison_blueprint([self.method], reference=self._reference is not None, eye=self._eye,
+                                    raw_eyes={self.method: self._raw_eye},
+                                    views=self._views, views3d=self._views3d, documents=self._has_documents,
+                                    timeline=timeline, metrics=timeline in self._metric_timelines,
+                                    overlay=self.overlay)
 
     def _send_blueprint(self, stream: Any = None) -> None:
         stream = stream or self._stream
         if stream is None or not self._blueprint:
             return
         stream.send_blueprint(self.build_blueprint(), make_active=True, make_default=True)
+
+
+def _eye_controls(eye: dict | None) -> Any:
+    import rerun.blueprint as rrb
+
+    if eye is None:
+        return None
+    return rrb.EyeControls3D(position=eye["position"], look_target=eye["look_target"], eye_up=eye["eye_up"])
+
+
+def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | None = None,
+                         raw_eyes: dict[str, dict | None] | None = None,
+                         views: dict[str, list[str]] | None = None, views3d: dict[str, list[str]] | None = None,
+                         documents: bool = True, timeline: str | None = None, metrics: bool = True,
+                         overlay: bool = False) -> Any:
+    """The layout of one run (or of a bench's runs overlaid: several `methods`, overlay=True), see build_blueprint.
+
+    eye: view_eye() of the reference cameras (None: the viewer frames the view itself); raw_eyes: per method, the
+    view_eye() of its own-frame view (from its final estimate); views / views3d: 2D and
+    extra 3D view origins per tab; documents: show config and summary; timeline: what the time panel binds to."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    names = [entity_part(m) for m in methods]
+    raw_views = [rrb.Spatial3DView(origin=f"raw/{m}", name=f"{m}: own frame",
+                                   eye_controls=_eye_controls((raw_eyes or {}).get(m))) for m in names]
+    if reference:
+        controls = _eye_controls(eye)
+        grid = True if eye is None else rrb.LineGrid3D(visible=True, plane=rr.components.Plane3D(
+            normal=eye["eye_up"], distance=-float(np.dot(eye["eye_up"], eye["look_target"]))))
+        main = rrb.Spatial3DView(origin="world", name="reference (grey) vs " + ", ".join(names) + " (aligned)",
+                                 eye_controls=controls, line_grid=grid)
+        side = list(raw_views)
+    else:
+        main, side = raw_views[0], raw_views[1:]
+    summaries = [f"summary/{m}" for m in names] if overlay else ["summary"]
+    bottom: list[Any] = []
+    if documents:
+        bottom += [rrb.TextDocumentView(origin=o, name="scores" if len(summaries) == 1 else o) for o in summaries]
+    if metrics:
+        bottom.append(rrb.TimeSeriesView(origin="metrics", name="metrics"))
+    left = rrb.Vertical(main, rrb.Horizontal(contents=bottom), row_shares=[3, 1]) if bottom else main
+    tabs: list[Any] = list(side)
+    for tab, origins in (views or {}).items():
+        tabs.append(rrb.Grid(contents=[rrb.Spatial2DView(origin=o, name=o) for o in origins[:MAX_VIEWS_PER_TAB]],
+                             name=tab))
+    for tab, origins in (views3d or {}).items():
+        tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in origins], name=tab))
+    tabs.append(rrb.TextLogView(origin="log", name="log"))
+    if documents:
+        tabs.append(rrb.TextDocumentView(origin="config", name="config"))
+    return rrb.Blueprint(
+        rrb.Horizontal(left, rrb.Tabs(contents=tabs), column_shares=[3, 2]),
+        # collapsed: the time controls and the timeline's scrubber, without the streams list (room for the views)
+        rrb.TimePanel(timeline=timeline, state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
 
 
 def _encoded(rr: Any, image: np.ndarray) -> Any:

@@ -37,6 +37,8 @@ from harness.core.options import Options, option
 
 # init values the method handles itself; any other value names an earlier stage that the runner resolves
 INIT_BUILTIN = ("identity", "noise", "reference")
+# the recording gets the cameras at most this many times along step (plus the last step); see NerfBase._train
+MAX_CAMERA_LOGS = 20
 
 
 @dataclass(frozen=True)
@@ -361,11 +363,18 @@ class NerfBase(Method):
         out: dict = {}
         acc, acc_n = 0.0, 0
 
+        # the probe scores the poses at every log step (the whole curve); the recording gets the cameras at most
+        # MAX_CAMERA_LOGS times, evenly over the run, and at the end: 100 cameras every 100 of 6000 steps was most of
+        # a 25 MB file
+        n_logs = steps // opts.log_every
+        camera_every = max(1, -(-n_logs // MAX_CAMERA_LOGS))
+
         def log_poses(step: int) -> None:
             recorder.set_step(step)
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
             probe.poses(est, train, step=step, protocol="barf")
-            recorder.log_cameras(est, inputs.K, sizes, train)
+            if (step // opts.log_every) % camera_every == 0 or step == steps:
+                recorder.log_cameras(est, inputs.K, sizes, train)
 
         progress = Progress(TextColumn("[bold]" + self.name), BarColumn(), MofNCompleteColumn(),
                             TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
