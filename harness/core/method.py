@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -51,6 +51,7 @@ class MethodResult:
 
     world_from_cam: np.ndarray
     registered: np.ndarray
+    _: KW_ONLY  # everything after the poses by keyword: a field added later cannot shift a caller's arguments
     K: np.ndarray | None = None
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
