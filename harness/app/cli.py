@@ -221,6 +221,9 @@ def train(what, preset, sets, seed, device, out_dir) -> None:
 from harness.app.commands.view import view as _view_command  # noqa: E402 - registered after the group exists
 
 main.add_command(_view_command)
+from harness.app.commands.snapshot import snapshot as _snapshot_command  # noqa: E402
+
+main.add_command(_snapshot_command)
 from harness.app.commands.bench import bench as _bench_command  # noqa: E402
 
 main.add_command(_bench_command)

@@ -1,0 +1,347 @@
+"""`harness snapshot RUN.rrd|RUN.json|BENCH_FOLDER [-o PNG] [--view NAME] [--time TIMELINE=VALUE]`: a PNG of what
+a person sees when they open the recording, taken by the real Rerun viewer running headless.
+
+The viewer is `rerun` from the venv (rerun-sdk ships it), started by `rerun.experimental.ViewerClient.spawn(
+headless=True)` on a free port of 127.0.0.1. Without a GPU it renders through Mesa's software Vulkan driver
+(lavapipe: Debian's mesa-vulkan-drivers and libvulkan1, installed by .ci/install-viewer-deps) with
+WGPU_BACKEND=vulkan, which is set unless the environment says otherwise. The headless viewer draws at 1920x1080.
+
+What is captured: the recording's own default layout (the blueprint the recorder wrote), the time cursor at the end
+of the timeline the layout opens on (or where --time puts it), after the picture stops changing (images decode and
+the viewer's start-up notices fade out; at most SETTLE_TIMEOUT_S). --view NAME captures one view alone (its name or
+origin as the layout shows it, e.g. `images/0` or a prefix of the comparison view's name such as `reference`).
+
+A bench folder (table.md and results.json beside its runs) gives one PNG per dataset: the runs of that dataset
+opened together (they share the bench's recording id, so the methods overlay) with a layout made for all of them
+(`comparison_blueprint` with every method), written as snapshot-<dataset>.png into -o DIR (default: the folder).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import socket
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import click
+
+from harness.app.cli_common import user_errors
+from harness.core.errors import HarnessError
+
+SETTLE_TIMEOUT_S = 60.0
+LOAD_TIMEOUT_S = 60.0
+
+
+class ViewerUnavailable(HarnessError):
+    """The headless viewer could not start here (no Vulkan driver, no `rerun` binary): the message says why."""
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def _output_to(path: Path) -> Iterator[None]:
+    """This process's stdout and stderr file descriptors go to `path` meanwhile: the spawned viewer inherits them,
+    and its start-up log lands there instead of on the user's terminal."""
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    with open(path, "ab") as log:
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved:
+            os.close(fd)
+
+
+def _log_tail(path: Path, lines: int = 3) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return ""
+    interesting = [ln.strip() for ln in text.splitlines() if ln.strip() and ("ERROR" in ln or "panic" in ln.lower()
+                                                                             or "error" in ln.lower())]
+    return " | ".join((interesting or text.splitlines())[-lines:])[:400]
+
+
+@contextlib.contextmanager
+def headless_viewer() -> Iterator[Any]:
+    """A headless Rerun viewer (rerun.experimental.ViewerClient) for the duration of the block, then quit.
+
+    Raises ViewerUnavailable with the viewer's own reason when it cannot start (e.g. "No graphics adapter was
+    found": install Mesa's Vulkan driver, .ci/install-viewer-deps)."""
+    from harness.app.commands.view import rerun_executable
+
+    try:
+        from rerun.experimental import ViewerClient
+    except ImportError as exc:
+        raise ViewerUnavailable(f"rerun-sdk has no experimental ViewerClient ({exc})") from None
+    executable = rerun_executable()
+    os.environ.setdefault("WGPU_BACKEND", "vulkan")
+    os.environ.setdefault("RUST_LOG", "warn")
+    fd, log_name = tempfile.mkstemp(prefix="pose-harness-viewer-", suffix=".log")
+    os.close(fd)
+    log_path = Path(log_name)
+    viewer = None
+    try:
+        try:
+            with _output_to(log_path):
+                viewer = ViewerClient.spawn(headless=True, port=_free_port(), executable_path=executable,
+                                            hide_welcome_screen=True)
+            viewer.get_state()  # answers only once the viewer has a graphics adapter
+        except Exception as exc:  # noqa: BLE001 - whatever stopped the viewer, say it in one line
+            reason = _log_tail(log_path) or str(exc).splitlines()[0]
+            raise ViewerUnavailable(f"the headless Rerun viewer could not start: {reason} (without a GPU it needs "
+                                    "mesa-vulkan-drivers and libvulkan1: .ci/install-viewer-deps)") from None
+        yield viewer
+    finally:
+        if viewer is not None:
+            with contextlib.suppress(Exception):
+                viewer.quit(timeout=10.0)
+        log_path.unlink(missing_ok=True)
+
+
+def _wait_loaded(viewer: Any, timeout: float = LOAD_TIMEOUT_S) -> Any:
+    deadline = time.monotonic() + timeout
+    state = viewer.get_state()
+    while state.loading and time.monotonic() < deadline:
+        time.sleep(0.5)
+        state = viewer.get_state()
+    if not state.recordings:
+        raise HarnessError("the viewer opened no recording from these files")
+    return state
+
+
+def _parse_time(spec: str | None) -> tuple[str, int] | None:
+    if spec is None:
+        return None
+    name, sep, value = spec.partition("=")
+    try:
+        if not sep or not name.strip():
+            raise ValueError
+        return name.strip(), int(value)
+    except ValueError:
+        raise HarnessError(f"--time {spec}: expected TIMELINE=VALUE with an integer value, e.g. step=500") from None
+
+
+def _set_time(viewer: Any, state: Any, time_spec: tuple[str, int] | None) -> None:
+    """The time cursor: --time, else the end of the timeline the layout opened on (paused there)."""
+    recording = next((r for r in state.recordings if r.store_id == state.active_recording), state.recordings[0])
+    timelines = {t.name: t for t in recording.timelines}
+    if time_spec is not None:
+        name, value = time_spec
+        if name not in timelines:
+            have = ", ".join(sorted(timelines)) or "none"
+            raise HarnessError(f"--time {name}={value}: the recording has no timeline '{name}' (it has {have})")
+        viewer.set_time(name, sequence=value, play_state="paused")
+        return
+    current = timelines.get(recording.current_timeline)
+    if current is not None and current.time_type == "sequence":
+        viewer.set_time(current.name, sequence=int(current.end), play_state="paused")
+
+
+def _view_id(state: Any, name: str) -> str:
+    """The id of the view called `name` (or with that origin, or whose name starts with it)."""
+    views = [v for v in state.views if v.visible]
+    for match in (lambda v: v.name == name, lambda v: v.origin.strip("/") == name.strip("/"),
+                  lambda v: v.name.startswith(name)):
+        found = [v for v in views if match(v)]
+        if found:
+            return found[0].view_id
+    shown = ", ".join(sorted({v.name for v in views}))
+    raise HarnessError(f"--view {name}: no such view in the layout (views: {shown})")
+
+
+def _settled_screenshot(viewer: Any, view_id: str | None, timeout: float = SETTLE_TIMEOUT_S) -> bytes:
+    """A screenshot once two in a row are identical (images decoded, notices gone), or the last one at timeout."""
+    deadline = time.monotonic() + timeout
+    previous = None
+    while True:
+        png = viewer.take_screenshot(view_id)
+        digest = hashlib.sha256(png).digest()
+        if digest == previous or time.monotonic() > deadline:
+            return png
+        previous = digest
+        time.sleep(0.5)
+
+
+def take_snapshot(files: list[Path], out: Path, *, view: str | None = None, time_spec: str | None = None,
+                  blueprint: Any = None) -> Path:
+    """Open `files` (.rrd, all of one recording or not) in a fresh headless viewer and write the PNG `out`.
+
+    blueprint: a rerun.blueprint.Blueprint to show instead of the recordings' own (a bench's overlay layout).
+    A fresh viewer each time: a viewer keeps what it loaded in its catalog by recording id, and the views of a
+    recording it showed before (a bench's runs of several datasets share one recording id)."""
+    parsed = _parse_time(time_spec)
+    with headless_viewer() as viewer, tempfile.TemporaryDirectory(prefix="pose-harness-snapshot-") as tmp:
+        if blueprint is not None:
+            files = [with_layout(files, blueprint, Path(tmp) / "with-layout.rrd")]
+        viewer.open([str(Path(f).resolve()) for f in files])
+        state = _wait_loaded(viewer)
+        _set_time(viewer, state, parsed)
+        view_id = _view_id(viewer.get_state(), view) if view else None
+        png = _settled_screenshot(viewer, view_id)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(png)
+    return out
+
+
+def with_layout(files: list[Path], blueprint: Any, out: Path) -> Path:
+    """One .rrd with the recording data of `files` (their own blueprints left out) and `blueprint` as its active
+    and default layout.
+
+    A separate .rbl does not do: the viewer files the recordings it opens under an application id of its own, and
+    a blueprint file beside them stays another application's."""
+    import warnings
+
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from harness.app.recording import APPLICATION_ID
+
+    readers = [RrdReader(str(f)) for f in files]
+    recording_id = readers[0].recordings()[0].recording_id
+    stream = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=recording_id)
+    stream.save(out)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*no footer.*")
+            for reader in readers:
+                stream.send_chunks(reader.stream())  # the recording's chunks only, not its blueprints
+        stream.send_blueprint(blueprint, make_active=True, make_default=True)
+        stream.flush()
+    finally:
+        stream.disconnect()
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Benches
+
+
+def is_bench(folder: Path) -> bool:
+    """A bench folder: results.json with a "runs" list (harness.app.bench writes it beside table.md)."""
+    return (Path(folder) / "results.json").is_file() and Path(folder).is_dir()
+
+
+def bench_runs(folder: Path) -> dict[str, list[dict]]:
+    """{dataset: [run results with a recording on disk]} of a bench folder, in the bench's order."""
+    try:
+        runs = json.loads((Path(folder) / "results.json").read_text())["runs"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise HarnessError(f"{folder}/results.json: not a bench's results ({exc})") from None
+    out: dict[str, list[dict]] = {}
+    for run in runs:
+        rec = run.get("recording")
+        if rec and Path(rec).is_file():
+            out.setdefault(str(run["dataset"]), []).append(run)
+    if not out:
+        raise HarnessError(f"{folder}: no run of this bench left a recording")
+    return out
+
+
+def bench_blueprint(runs: list[dict]) -> Any:
+    """The overlay layout of one dataset's runs of a bench: the comparison with every method, one own-frame view
+    per method, the 2D views the recordings have, the metrics and every method's scores."""
+    import numpy as np
+
+    from harness.app.recording import comparison_blueprint, read_rrd_rows, view_eye
+
+    methods = list(dict.fromkeys(str(r["method"]) for r in runs))
+    eye, reference, raw_eyes = None, False, {}
+    for run in runs:
+        npz = Path(run.get("poses") or Path(run["recording"]).with_suffix(".npz"))
+        if not npz.is_file():
+            continue
+        with np.load(npz) as data:
+            if "ref_world_from_cam" in data and eye is None:
+                reference = True
+                eye = view_eye(np.asarray(data["ref_world_from_cam"], np.float64))
+            poses, registered = np.asarray(data["world_from_cam"], np.float64), np.asarray(data["registered"], bool)
+            raw_eyes[str(run["method"])] = view_eye(poses[registered])
+    entities: set[str] = set()
+    timelines: set[str] = set()
+    metric_timelines: set[str] = set()
+    for run in runs:
+        for entity, rows in read_rrd_rows(run["recording"]).items():
+            entities.add(entity)
+            timelines |= set(rows) - {"static", "log_time"}
+            if entity.startswith("metrics/"):
+                metric_timelines |= set(rows) - {"static", "log_time"}
+    views: dict[str, list[str]] = {}
+    for entity in sorted(entities, key=_natural):
+        parts = entity.split("/")
+        if parts[0] == "images" and len(parts) == 2:
+            views.setdefault("images", []).append(entity)
+        elif parts[0] in ("matches", "flow", "render") and len(parts) == 3 and parts[1] in methods:
+            views.setdefault(parts[0], []).append(entity)
+        elif parts[0] == "render" and len(parts) == 4 and parts[1] in methods:
+            views.setdefault("render", []).append(entity)
+    views3d = {"pair": [f"pair/{m}" for m in methods if f"pair/{m}" in entities]}
+    timeline = "frame" if "frame" in timelines else ("step" if "step" in timelines else None)
+    return comparison_blueprint(methods, reference=reference, eye=eye, raw_eyes=raw_eyes, views=views,
+                                views3d={k: v for k, v in views3d.items() if v}, documents=True, timeline=timeline,
+                                metrics=timeline in metric_timelines, overlay=True)
+
+
+def _natural(text: str) -> list:
+    import re
+
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", text)]
+
+
+def snapshot_target(target: Path, out: Path | None = None, *, view: str | None = None,
+                    time_spec: str | None = None) -> list[Path]:
+    """`harness snapshot`: the PNGs written for a .rrd / results .json (one) or a bench folder (one per dataset)."""
+    from harness.app.commands.view import find_recordings
+
+    target = Path(target)
+    _parse_time(time_spec)  # a bad --time is refused before the viewer starts
+    if target.is_dir() and is_bench(target):
+        per_dataset = bench_runs(target)
+        folder = Path(out) if out is not None else target
+        from harness.app.runner import safe_name
+
+        written = []
+        for dataset, runs in per_dataset.items():  # one viewer each: the runs share the bench's recording id
+            png = folder / f"snapshot-{safe_name(dataset)}.png"
+            files = [Path(r["recording"]) for r in runs]
+            written.append(take_snapshot(files, png, view=view, time_spec=time_spec,
+                                         blueprint=bench_blueprint(runs)))
+        return written
+    files = find_recordings(target)
+    if len(files) > 1:
+        raise HarnessError(f"{target}: {len(files)} recordings; give one .rrd/.json, or a bench folder")
+    png = Path(out) if out is not None else files[0].with_suffix(".png")
+    return [take_snapshot(files, png, view=view, time_spec=time_spec)]
+
+
+@click.command("snapshot")
+@click.argument("target", type=click.Path())
+@click.option("-o", "--out", "out", default=None, type=click.Path(),
+              help="PNG to write (default: beside the recording); for a bench folder, the folder for its PNGs.")
+@click.option("--view", default=None, metavar="NAME",
+              help="Capture only this view (its name or origin, e.g. images/0), not the whole viewer.")
+@click.option("--time", "time_spec", default=None, metavar="TIMELINE=VALUE",
+              help="Put the time cursor here (e.g. step=500); default: the end of the timeline the layout opens on.")
+@user_errors
+def snapshot(target, out, view, time_spec) -> None:
+    """Save a PNG of a recording (RUN.rrd, RUN.json or a bench folder) as the Rerun viewer shows it (headless)."""
+    for png in snapshot_target(Path(target), Path(out) if out else None, view=view, time_spec=time_spec):
+        click.echo(str(png))

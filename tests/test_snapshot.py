@@ -1,0 +1,162 @@
+"""The recordings in the real Rerun viewer (headless, software Vulkan): `harness snapshot` of one run of each method
+family and of a bench folder, checked for content: the comparison view is not blank, and it changes when the run's
+cameras are taken out of the recording. Skipped, with the viewer's reason, where the viewer cannot start (no Vulkan
+driver: .ci/install-viewer-deps installs Mesa's).
+
+Small scenes and test presets: software rendering on a shared 2-core CPU takes a few seconds per picture (each
+snapshot starts a viewer of its own).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rerun")
+cv2 = pytest.importorskip("cv2")
+
+from harness.app import bench, runner  # noqa: E402
+from harness.app.commands import snapshot as snap  # noqa: E402
+from harness.app.recording import read_rrd_rows  # noqa: E402
+
+TINY = {"dataset.n_views": "8", "dataset.width": "192", "dataset.height": "144"}
+COMPARISON = "reference"  # the comparison view's name starts with it (--view takes a prefix)
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    """Skips the module's tests, with the viewer's reason, where the headless viewer cannot start."""
+    try:
+        with snap.headless_viewer():
+            pass
+    except snap.ViewerUnavailable as exc:
+        pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="module")
+def runs_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("runs")
+
+
+def _run(runs_dir: Path, method: str, dataset: str = "synthetic-forward", preset: str = "default", **overrides):
+    req = runner.RunRequest(method=method, dataset=dataset, preset=preset, out_dir=runs_dir, device="cpu",
+                            overrides={**TINY, **overrides})
+    res = runner.run(req)
+    assert res["status"] == "ok", res["error"]
+    return Path(res["_json_path"])
+
+
+def _image(png: Path) -> np.ndarray:
+    image = cv2.imread(str(png), cv2.IMREAD_COLOR)
+    assert image is not None, f"{png} is not a PNG"
+    return image
+
+
+def _drawn_fraction(image: np.ndarray) -> float:
+    """Share of pixels brighter than the dark background and its grid lines (cameras, points, segments, text)."""
+    return float((image.max(axis=2) > 110).mean())
+
+
+def _without_cameras(rrd: Path, out: Path) -> Path:
+    """The recording with every camera, trajectory and error segment dropped (points and images kept)."""
+    drop = [e for e in read_rrd_rows(rrd) if "/cam_" in e or e.endswith(("/cameras", "/trajectory", "/errors"))]
+    assert drop, "the recording has no camera entity"
+    cmd = [sys.executable, "-m", "rerun_cli", "rrd", "filter", "-o", str(out), str(rrd)]
+    for entity in drop:
+        cmd += ["--drop-entity", "/" + entity]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+    return out
+
+
+def _check_comparison(viewer, json_path: Path, tmp_path: Path, min_drawn: float = 0.002) -> np.ndarray:
+    """Snapshot of the comparison view of a run and of the same run without its cameras: drawn, and different."""
+    rrd = json_path.with_suffix(".rrd")
+    shot = _image(snap.take_snapshot([rrd], tmp_path / "comparison.png", view=COMPARISON))
+    bare = _image(snap.take_snapshot([_without_cameras(rrd, tmp_path / "bare.rrd")], tmp_path / "bare.png",
+                                     view=COMPARISON))
+    assert shot.shape[0] > 200 and shot.shape[1] > 300
+    assert _drawn_fraction(shot) > min_drawn, f"the comparison view looks blank ({_drawn_fraction(shot):.4f})"
+    changed = float((np.abs(shot.astype(int) - bare.astype(int)).max(axis=2) > 40).mean())
+    assert changed > 0.002, f"removing the cameras changed only {changed:.4f} of the comparison view"
+    return shot
+
+
+def test_sfm_run(viewer, runs_dir, tmp_path):
+    js = _run(runs_dir, "sfm")
+    _check_comparison(viewer, js, tmp_path)
+    # the whole layout too: the viewer's full window, the comparison on the left
+    full = _image(snap.take_snapshot([js.with_suffix(".rrd")], tmp_path / "full.png"))
+    h, w = full.shape[:2]
+    assert (w, h) == (1920, 1080)
+    assert _drawn_fraction(full[int(0.05 * h):int(0.7 * h), : int(0.55 * w)]) > 0.002
+
+
+def test_colmap_run(viewer, runs_dir, tmp_path):
+    pytest.importorskip("pycolmap")
+    _check_comparison(viewer, _run(runs_dir, "colmap"), tmp_path)
+
+
+def test_transnet_run(viewer, runs_dir, tmp_path):
+    _check_comparison(viewer, _run(runs_dir, "transnet", preset="test"), tmp_path)
+
+
+def test_barf_run_along_step(viewer, runs_dir, tmp_path):
+    js = _run(runs_dir, "barf", dataset="synthetic-orbit", preset="test", init="noise")
+    _check_comparison(viewer, js, tmp_path)
+    # the cursor can go back along step (the first probe of the poses, step 0), and the picture changes with it
+    start = _image(snap.take_snapshot([js.with_suffix(".rrd")], tmp_path / "step0.png", view=COMPARISON,
+                                      time_spec="step=0"))
+    assert _drawn_fraction(start) > 0.002
+
+
+def test_bench_folder(viewer, runs_dir, tmp_path):
+    _, _, folder = bench.bench(["sfm", "flow-essential"], ["synthetic-forward"], [0], overrides=dict(TINY),
+                               out_dir=tmp_path / "bench", device="cpu")
+    (png,) = snap.snapshot_target(folder)
+    assert png.name == "snapshot-synthetic-forward.png" and png.parent == folder
+    full = _image(png)
+    h, w = full.shape[:2]
+    assert _drawn_fraction(full[int(0.05 * h):int(0.7 * h), : int(0.55 * w)]) > 0.002
+
+
+def test_bad_time_and_view_are_refused(viewer, runs_dir, tmp_path):
+    from harness.core.errors import HarnessError
+
+    rrd = _run(runs_dir, "flow-essential", preset="test").with_suffix(".rrd")
+    with pytest.raises(HarnessError, match="expected TIMELINE=VALUE"):
+        snap.take_snapshot([rrd], tmp_path / "x.png", time_spec="step")
+    with pytest.raises(HarnessError, match="no timeline 'step'"):
+        snap.take_snapshot([rrd], tmp_path / "x.png", time_spec="step=3")
+    with pytest.raises(HarnessError, match="no such view"):
+        snap.take_snapshot([rrd], tmp_path / "x.png", view="nothing-like-this")
+
+
+def test_view_web_serves_the_page(runs_dir, tmp_path):
+    """`harness view --web` at the HTTP level: the URL it prints answers 200 with Rerun's web viewer page; SIGTERM
+    stops the command and the server it started."""
+    import os
+    import signal
+    import urllib.request
+
+    js = _run(runs_dir, "flow-essential", preset="test")
+    web_port, grpc_port = snap._free_port(), snap._free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "harness.app.cli", "view", "--web", str(js),
+                             "--web-port", str(web_port), "--grpc-port", str(grpc_port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        assert url.startswith(f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp"), (url, proc.stderr.read())
+        with urllib.request.urlopen(url, timeout=20) as response:
+            assert response.status == 200
+            assert "rerun" in response.read().decode("utf-8", "replace").lower()
+    finally:
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)
+    assert proc.returncode == 0
+    # the server is gone with it: nothing answers on its port any more
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=3)
