@@ -175,6 +175,83 @@ def _irls_weights(sq_norm: np.ndarray, loss: str, f_scale: float) -> tuple[np.nd
     raise ValueError(f"unknown loss {loss!r}")
 
 
+class _ReducedCameraSystem:
+    """Assembles sum_p W_cp V_p^-1 W_c'p^T, the point part of the Schur complement S = U - W V^-1 W^T, in one of
+    two ways chosen by cost (both give the same matrix):
+
+    blocks  per point, every pair (o, o') of its observations in free cameras gives the 6x6 block Y_o W_o'^T at
+            (camera of o, camera of o'). S is symmetric (Y_o' W_o^T is the transpose), so each pair is formed once
+            with the lower camera first and the pairs sorted by block once; a block is then one BLAS product of
+            its pairs' Y and W laid side by side (6 x 3n each); sum_p L_p (L_p + 1) / 2 pairs (L_p: the point's
+            free observations), gathered in chunks of blocks. Cheap when tracks are short (orbits, rings).
+    dense   Y and W as dense (6C, 3P) matrices and one BLAS product: (6C)^2 3P multiply-adds whatever the
+            visibility, so it wins only when the tracks are long (forward-facing scenes: each point in half the
+            views) and the matrices are small (<= 1e7 entries).
+    Measured on this machine: one block entry costs about as much as 60 dense multiply-adds.
+    """
+
+    DENSE_MAX_ENTRIES = 10_000_000
+    DENSE_FLOPS_PER_BLOCK_ENTRY = 60.0
+    CHUNK_BLOCKS = 256
+
+    def __init__(self, cam_slot: np.ndarray, point: np.ndarray, n_cams: int, n_points: int) -> None:
+        """cam_slot (Mf,): free-camera slot of each free observation; point (Mf,): its point."""
+        self.n = 6 * n_cams
+        self.n_cams = n_cams
+        counts = np.bincount(point, minlength=n_points).astype(np.int64)
+        n_pairs = int(np.sum(counts * (counts + 1) // 2))
+        dense_flops = 2.0 * self.n**2 * 3 * n_points
+        self.dense = (self.n * 3 * n_points <= self.DENSE_MAX_ENTRIES
+                      and dense_flops <= self.DENSE_FLOPS_PER_BLOCK_ENTRY * 36 * n_pairs)
+        if self.dense:
+            self.rows = (6 * cam_slot[:, None, None] + np.arange(6)[None, :, None]).repeat(3, 2).ravel()
+            self.cols = (3 * point[:, None, None] + np.arange(3)[None, None, :]).repeat(6, 1).ravel()
+            self.shape = (self.n, 3 * n_points)
+            return
+        # pairs (o, o') of observations of the same point, o' at or after o in the point's group
+        order = np.argsort(point, kind="stable")
+        group_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rank = np.arange(len(order)) - group_start[point[order]]  # position of each sorted obs in its group
+        reps = counts[point[order]] - rank  # partners at or after it
+        first = np.repeat(np.arange(len(order)), reps)
+        offset = np.arange(len(first)) - np.repeat(np.cumsum(reps) - reps, reps)
+        a, b = order[first], order[first + offset]
+        # the lower camera first (a point has one observation per camera, so c_a != c_b unless a == b)
+        swap = cam_slot[a] > cam_slot[b]
+        a, b = np.where(swap, b, a), np.where(swap, a, b)
+        block = cam_slot[a] * n_cams + cam_slot[b]
+        by_block = np.argsort(block, kind="stable")
+        self.pair_a, self.pair_b, block = a[by_block], b[by_block], block[by_block]
+        starts = np.flatnonzero(np.concatenate([[True], block[1:] != block[:-1]]))
+        self.block_cams = (block[starts] // n_cams, block[starts] % n_cams)
+        self.block_bounds = np.concatenate([starts, [len(block)]])  # pairs of block q: bounds[q]:bounds[q + 1]
+
+    def assemble(self, Y: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """sum_p W_p V_p^-1 W_p^T as a dense (6C, 6C) matrix from Y = W V^-1 and W, both (Mf, 6, 3)."""
+        if self.dense:
+            Yd = np.zeros(self.shape)
+            Yd[self.rows, self.cols] = Y.ravel()
+            Wd = np.zeros(self.shape)
+            Wd[self.rows, self.cols] = W.ravel()
+            return Yd @ Wd.T
+        cu, cv = self.block_cams
+        sums = np.empty((len(cu), 6, 6))
+        bounds = self.block_bounds
+        for k in range(0, len(cu), self.CHUNK_BLOCKS):
+            # the chunk's pairs as (6, 3 n) matrices: each block is then one BLAS product of column slices
+            lo, hi = bounds[k], bounds[min(k + self.CHUNK_BLOCKS, len(cu))]
+            Ya = Y[self.pair_a[lo:hi]].transpose(1, 0, 2).reshape(6, -1)
+            Wb = W[self.pair_b[lo:hi]].transpose(1, 0, 2).reshape(6, -1)
+            for q in range(k, min(k + self.CHUNK_BLOCKS, len(cu))):
+                s0, s1 = 3 * (bounds[q] - lo), 3 * (bounds[q + 1] - lo)
+                sums[q] = Ya[:, s0:s1] @ Wb[:, s0:s1].T
+        S = np.zeros((self.n_cams, 6, self.n_cams, 6))
+        S[cu, :, cv, :] = sums
+        off = cu != cv
+        S[cv[off], :, cu[off], :] = sums[off].transpose(0, 2, 1)
+        return S.reshape(self.n, self.n)
+
+
 def bundle_adjust_schur(
     cam_from_world: np.ndarray,
     points: np.ndarray,
@@ -189,10 +266,10 @@ def bundle_adjust_schur(
     ftol: float = 1e-6,
 ) -> BundleResult:
     """The same problem as `bundle_adjust`, solved by this project's Levenberg-Marquardt with the Schur
-    complement on the camera block (dense (6C, 6C) reduced system, 3x3 point blocks inverted in batch) and
-    IRLS for the robust loss (weights rho'(|r|^2 / f^2) per observation, the residual's two coordinates
-    together). Same parametrisation and gauge as `bundle_adjust`; much faster for the few-camera,
-    many-point problems here because it avoids scipy's iterative lsmr on a (2M, 6C + 3P) matrix."""
+    complement on the camera block (dense (6C, 6C) reduced system assembled by `_ReducedCameraSystem`, 3x3 point
+    blocks inverted in batch) and IRLS for the robust loss (weights rho'(|r|^2 / f^2) per observation, the
+    residual's two coordinates together). Same parametrisation and gauge as `bundle_adjust`; much faster for
+    these problems because it avoids scipy's iterative lsmr on a (2M, 6C + 3P) matrix."""
     cam_from_world = np.asarray(cam_from_world, np.float64)
     X = np.asarray(points, np.float64).copy()
     obs_cam = np.asarray(obs_cam, np.int64)
@@ -208,27 +285,18 @@ def bundle_adjust_schur(
     t = cam_from_world[:, :3, 3].copy()
     Kobs = K[obs_cam]
     oslot = slot[obs_cam]
-    ofree = oslot >= 0
-    # sparsity of W (camera-point coupling) for the Schur complement S = U - W V^-1 W^T, built once; each
-    # iteration only refills .data through `w_perm` (no COO -> CSR conversion, no index sorting)
-    f_idx = np.flatnonzero(ofree)
-    w_rows = (6 * oslot[f_idx][:, None, None] + np.arange(6)[None, :, None]).repeat(3, 2).ravel()
-    w_cols = (3 * obs_point[f_idx][:, None, None] + np.arange(3)[None, None, :]).repeat(6, 1).ravel()
-    W_struct = sp.csr_matrix((np.arange(len(w_rows), dtype=np.float64) + 1, (w_rows, w_cols)), shape=(6 * nf, 3 * P))
-    W_struct.sort_indices()
-    w_perm = W_struct.data.astype(np.int64) - 1
-    WT_struct = W_struct.T.tocsr()
-    WT_struct.sort_indices()
-    wt_perm = WT_struct.data.astype(np.int64) - 1
-    # summation matrices: per-observation blocks -> per-point / per-camera sums by one sparse product
+    f_idx = np.flatnonzero(oslot >= 0)
+    f_slot, f_point = oslot[f_idx], obs_point[f_idx]
+    # per-observation blocks -> per-point / per-camera sums by one sparse product
     sum_pt = sp.csr_matrix((np.ones(M), (obs_point, np.arange(M))), shape=(P, M))
-    sum_cam = sp.csr_matrix((np.ones(len(f_idx)), (oslot[f_idx], np.arange(len(f_idx)))), shape=(nf, len(f_idx)))
-
-    dense_schur = 6 * nf * 3 * P <= 10_000_000
+    sum_pt_f = sp.csr_matrix((np.ones(len(f_idx)), (f_point, np.arange(len(f_idx)))), shape=(P, len(f_idx)))
+    sum_cam = sp.csr_matrix((np.ones(len(f_idx)), (f_slot, np.arange(len(f_idx)))), shape=(nf, len(f_idx)))
+    reduced = _ReducedCameraSystem(f_slot, f_point, nf, P) if nf else None
+    diag6 = np.arange(6)
 
     def outer2(A, B):
-        """sum_k A[:, k, :] outer B[:, k, :] for (M, 2, a), (M, 2, b) -> (M, a, b)."""
-        return A[:, 0, :, None] * B[:, 0, None, :] + A[:, 1, :, None] * B[:, 1, None, :]
+        """sum_k A[:, k, :] outer B[:, k, :] for (M, 2, a), (M, 2, b) -> (M, a, b) (batched A^T B)."""
+        return np.matmul(A.transpose(0, 2, 1), B)
 
     def residuals(R, t, X):
         p = np.einsum("mij,mj->mi", R[obs_cam], X[obs_point]) + t[obs_cam]
@@ -246,62 +314,46 @@ def bundle_adjust_schur(
     initial_rmse = float(np.sqrt(np.mean(np.sum(r**2, 1)))) if M else 0.0
     lam = 1e-3
     it = 0
+    eye3 = np.eye(3)
     for it in range(1, max_iters + 1):
         Jp = (Kobs[:, :2, :] - uv[:, :, None] * Kobs[:, 2:3, :]) / wz[:, None, None]  # (M, 2, 3)
         JX = Jp @ R[obs_cam]
-        # left perturbation at delta = 0: d(exp(d) R X)/dd = -[R X]x
-        Jrot = -Jp @ hat(p - t[obs_cam])
-        Jc = np.concatenate([Jrot, Jp], 2)  # (M, 2, 6)
-        wr = w[:, None] * r
-        # point blocks, camera blocks and coupling, IRLS-weighted
         JXw = JX * w[:, None, None]
+        wr = w[:, None] * r
         V = (sum_pt @ outer2(JXw, JX).reshape(M, 9)).reshape(P, 3, 3)
         gp = sum_pt @ (JX[:, 0] * wr[:, 0:1] + JX[:, 1] * wr[:, 1:2])
-        Jcf = Jc[f_idx]
-        Jcfw = Jcf * w[f_idx, None, None]
-        U = (sum_cam @ outer2(Jcfw, Jcf).reshape(-1, 36)).reshape(nf, 6, 6)
-        gc = sum_cam @ (Jcf[:, 0] * wr[f_idx, 0:1] + Jcf[:, 1] * wr[f_idx, 1:2])
-        Wm = outer2(Jcfw, JX[f_idx]).ravel()  # (Mf, 6, 3) flattened
-        Wsp = W_struct.copy()
-        Wsp.data = Wm[w_perm]
-        WTsp = WT_struct.copy()
-        WTsp.data = Wm[wt_perm]
-        if dense_schur:
-            Wd = np.zeros((6 * nf, 3 * P))
-            Wd[w_rows, w_cols] = Wm
-        Wm = Wm.reshape(-1, 6, 3)
-        eye3 = np.eye(3)
-        eye6 = np.eye(6)
+        if nf:
+            # left perturbation at delta = 0: d(exp(d) R X)/dd = -[R X]x
+            Jpf = Jp[f_idx]
+            Jcf = np.concatenate([-Jpf @ hat(p[f_idx] - t[obs_cam[f_idx]]), Jpf], 2)  # (Mf, 2, 6)
+            Jcfw = Jcf * w[f_idx, None, None]
+            U = (sum_cam @ outer2(Jcfw, Jcf).reshape(-1, 36)).reshape(nf, 6, 6)
+            gc = sum_cam @ (Jcf[:, 0] * wr[f_idx, 0:1] + Jcf[:, 1] * wr[f_idx, 1:2])
+            Wm = outer2(Jcfw, JX[f_idx])  # (Mf, 6, 3)
+            U_diag = U[:, diag6, diag6]
+        V_diag = np.einsum("pii->pi", V)
         improved = False
         converged = False
         for _ in range(10):
-            Vd = V + lam * (np.einsum("pii->pi", V)[:, :, None] * eye3 + 1e-9 * eye3)
-            Vinv = np.linalg.inv(Vd)
+            Vinv = np.linalg.inv(V + lam * (V_diag[:, :, None] * eye3 + 1e-9 * eye3))
             if nf:
-                Ud = U + lam * (np.einsum("cii->ci", U)[:, :, None] * eye6 + 1e-9 * eye6)
-                # Y = W V^-1 per observation, same sparsity as W
-                Vo = Vinv[obs_point[f_idx]]
-                Y = (Wm[:, :, :, None] * Vo[:, None, :, :]).sum(2).ravel()
-                if dense_schur:
-                    # (6C x 3P) dense products beat the sparse ones while the matrices fit in ~80 MB
-                    Yd = np.zeros((6 * nf, 3 * P))
-                    Yd[w_rows, w_cols] = Y
-                    S = -(Yd @ Wd.T)
-                    Ysp = Yd
-                else:
-                    Ysp = W_struct.copy()
-                    Ysp.data = Y[w_perm]
-                    S = -(Ysp @ WTsp).toarray()
-                for c in range(nf):
-                    S[6 * c: 6 * c + 6, 6 * c: 6 * c + 6] += Ud[c]
-                rhs = gc.ravel() - Ysp @ gp.ravel()
+                Vo = Vinv[f_point]
+                Y = Wm[:, :, 0, None] * Vo[:, None, 0, :]
+                Y += Wm[:, :, 1, None] * Vo[:, None, 1, :]
+                Y += Wm[:, :, 2, None] * Vo[:, None, 2, :]  # Y = W V^-1 per observation, (Mf, 6, 3)
+                S = -reduced.assemble(Y, Wm)
+                blocks = S.reshape(nf, 6, nf, 6)
+                idx = np.arange(nf)
+                blocks[idx, :, idx, :] += U
+                blocks[idx, diag6[:, None], idx, diag6[:, None]] += lam * (U_diag.T + 1e-9)
+                rhs = gc.ravel() - (sum_cam @ np.einsum("mij,mj->mi", Y, gp[f_point])).ravel()
                 try:
                     dc = -np.linalg.solve(S, rhs).reshape(nf, 6)
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
                 # dp = -V^-1 (gp + W^T dc)
-                t_p = gp + (WTsp @ dc.ravel()).reshape(P, 3)
+                t_p = gp + sum_pt_f @ np.einsum("mij,mi->mj", Wm, dc[f_slot])
             else:
                 dc = np.zeros((0, 6))
                 t_p = gp

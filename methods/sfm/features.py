@@ -18,6 +18,7 @@ import numpy as np
 from methods.sfm.epipolar import ransac_fundamental, homography_inlier_ratio
 from methods.sfm.errors import DegenerateError
 from methods.sfm.pnp import normalised_coords
+from methods.sfm.ransac import required_iterations
 
 
 @dataclass
@@ -188,13 +189,24 @@ def seeded_order(seed: int, key: tuple[int, ...], n: int) -> np.ndarray:
 
 def essential_cv2(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
                   threshold_px: float, confidence: float, order: np.ndarray | None = None,
-                  max_iters: int = 10000) -> tuple[np.ndarray | None, np.ndarray | None]:
+                  max_iters: int = 10000, min_inliers: int = 0) -> tuple[np.ndarray | None, np.ndarray | None]:
     """cv2.findEssentialMat on K-normalised coordinates: (E (3, 3) or None, inlier mask (M,) bool or None).
 
     estimator "usac_magsac" (USAC_MAGSAC) or "ransac_e" (cv2.RANSAC); `order` (a permutation of the M matches,
-    `seeded_order`) is the order the estimator sees them in; the mask comes back in the callers' order."""
+    `seeded_order`) is the order the estimator sees them in; the mask comes back in the callers' order.
+
+    min_inliers > 0: the caller refuses an E with fewer inliers, so an E it keeps has an inlier ratio of at least
+    min_inliers / M, and `required_iterations` of that ratio find an all-inlier 5-point sample with probability
+    `confidence` (the criterion the estimators stop by themselves): more iterations cannot turn a refused pair into
+    a kept one. On pairs with few matches, where RANSAC used to run all `max_iters` (templeSparseRing: 86 of 120
+    pairs, 95% of the verification time), this cap ends it after a few hundred (same pairs kept)."""
     import cv2
 
+    if min_inliers > 0:
+        if len(uv_i) < min_inliers:
+            return None, None
+        needed = required_iterations(min(1.0, min_inliers / len(uv_i)), 5, confidence)
+        max_iters = int(min(max_iters, max(100, np.ceil(needed))))
     order = np.arange(len(uv_i)) if order is None else np.asarray(order)
     xi = normalised_coords(uv_i, K_i)[order]
     xj = normalised_coords(uv_j, K_j)[order]
@@ -212,24 +224,31 @@ def essential_cv2(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.n
 def verify_pair(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, estimator: str,
                 threshold_px: float, rng: np.random.Generator, confidence: float = 0.999,
                 max_h_ratio: float = 0.9, essential: tuple | None = None,
-                order: np.ndarray | None = None) -> tuple[np.ndarray, str, np.ndarray | None, float]:
+                order: np.ndarray | None = None, min_inliers: int = 0) -> tuple[np.ndarray, str, np.ndarray | None, float]:
     """Inliers (M,) of the matches under two-view geometry, the pair kind and F (pixel F, or None).
 
     estimator: "ransac_f" (own normalised 8-point RANSAC, Sampson distance, seed path), "usac_magsac" or
     "ransac_e" (cv2.findEssentialMat with USAC_MAGSAC or RANSAC on K-normalised coordinates, 5-point solver; the
     matches in `order`, see `seeded_order`). `essential`: (E, mask) found beforehand (verify_all's threads).
+    min_inliers: the least the caller keeps (bounds the RANSAC iterations, see `essential_cv2`).
     """
     m = len(uv_i)
     if m < 8:
         return np.zeros(m, bool), "failed", None, 0.0
     if estimator == "ransac_f":
+        max_iters = 10000
+        if min_inliers > 0:  # as in essential_cv2, for 8-point samples
+            if m < min_inliers:
+                return np.zeros(m, bool), "failed", None, 0.0
+            max_iters = int(min(max_iters, max(100, np.ceil(required_iterations(min(1.0, min_inliers / m), 8,
+                                                                                confidence)))))
         try:
-            F, inl = ransac_fundamental(uv_i, uv_j, threshold_px, rng, confidence, max_h_ratio=None)
+            F, inl = ransac_fundamental(uv_i, uv_j, threshold_px, rng, confidence, max_iters, max_h_ratio=None)
         except DegenerateError:
             return np.zeros(m, bool), "failed", None, 0.0
     elif estimator in ("usac_magsac", "ransac_e"):
         E, inl = essential if essential is not None else essential_cv2(
-            uv_i, uv_j, K_i, K_j, estimator, threshold_px, confidence, order)
+            uv_i, uv_j, K_i, K_j, estimator, threshold_px, confidence, order, min_inliers=min_inliers)
         if E is None:
             return np.zeros(m, bool), "failed", None, 0.0
         F = np.linalg.inv(K_j).T @ E @ np.linalg.inv(K_i)
@@ -259,12 +278,13 @@ def verify_all(corr: Correspondences, raw: dict, K: np.ndarray, estimator: str, 
         keys = [key for key in uv if len(uv[key][0]) >= 8]
         with ThreadPoolExecutor(max_workers=_workers(workers)) as pool:
             found = pool.map(lambda key: essential_cv2(*uv[key], K[key[0]], K[key[1]], estimator, threshold_px,
-                                                       confidence, orders[key]), keys)
+                                                       confidence, orders[key], min_inliers=min_inliers), keys)
             essentials = dict(zip(keys, found))
     for (i, j), (a, b) in raw.items():
         uv_i, uv_j = uv[(i, j)]
         inl, kind, F, ratio = verify_pair(uv_i, uv_j, K[i], K[j], estimator, threshold_px, rng, confidence, max_h_ratio,
-                                          essential=essentials.get((i, j)), order=orders[(i, j)])
+                                          essential=essentials.get((i, j)), order=orders[(i, j)],
+                                          min_inliers=min_inliers)
         if inl.sum() < min_inliers:
             kind = "failed"
         corr.pairs[(i, j)] = PairMatches2D(a, b, inl, kind, F, ratio)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from harness.core.geometry import make_pose, project_rotation, quat_wxyz_from_rotation, rotation_from_quat_wxyz
+from harness.core.geometry import hat, make_pose, project_rotation, quat_wxyz_from_rotation, rotation_from_quat_wxyz
 from methods.sfm.errors import DegenerateError
 from methods.sfm.ransac import ransac
 
@@ -142,7 +142,34 @@ def pnp_nonlinear(
         q = p[:, :2] / p[:, 2:3]
         return (q @ K[:2, :2].T + K[:2, 2] - uv).ravel()
 
-    res = least_squares(fun, x0, method="trf", loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev)
+    def jac(x):
+        # R(q) X = X + 2 w (v x X) + 2 v x (v x X) for the unit quaternion (w, v) = q / |q|; then the chain rule
+        # through the normalisation and the pinhole projection (analytic: finite differences cost 7 residual
+        # evaluations per step and were the mapper's second-largest cost)
+        norm = np.linalg.norm(x[:4])
+        qn = x[:4] / norm
+        w, v = qn[0], qn[1:]
+        p = X @ rotation_from_quat_wxyz(qn).T + x[4:]
+        vxX = np.cross(v, X)
+        d_w = 2.0 * vxX  # (N, 3)
+        eye = np.eye(3)
+        vX = X @ v
+        # d(RX)/dv = -2 w [X]x + 2 ((v . X) I + v X^T - 2 X v^T), per point (N, 3, 3)
+        d_v = (-2.0 * w * hat(X) + 2.0 * (vX[:, None, None] * eye + v[None, :, None] * X[:, None, :]
+                                          - 2.0 * X[:, :, None] * v[None, None, :]))
+        d_qn = np.concatenate([d_w[:, :, None], d_v], 2)  # (N, 3, 4)
+        d_q = d_qn @ ((np.eye(4) - np.outer(qn, qn)) / norm)
+        z = p[:, 2]
+        Jp = np.zeros((len(X), 2, 3))  # d pixels / d p, K's skew included
+        Jp[:, 0, 0] = K[0, 0] / z
+        Jp[:, 0, 1] = K[0, 1] / z
+        Jp[:, 1, 1] = K[1, 1] / z
+        Jp[:, 0, 2] = -(K[0, 0] * p[:, 0] + K[0, 1] * p[:, 1]) / z**2
+        Jp[:, 1, 2] = -K[1, 1] * p[:, 1] / z**2
+        return np.concatenate([Jp @ d_q, Jp], 2).reshape(-1, 7)
+
+    res = least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, x_scale="jac",
+                        max_nfev=max_nfev)
     return make_pose(rotation_from_quat_wxyz(res.x[:4]), res.x[4:])
 
 
