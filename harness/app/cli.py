@@ -224,6 +224,9 @@ main.add_command(_view_command)
 from harness.app.commands.snapshot import snapshot as _snapshot_command  # noqa: E402
 
 main.add_command(_snapshot_command)
+from harness.app.commands.plot import plot as _plot_command  # noqa: E402
+
+main.add_command(_plot_command)
 from harness.app.commands.bench import bench as _bench_command  # noqa: E402
 
 main.add_command(_bench_command)
