@@ -1,8 +1,9 @@
 """COLMAP baselines through pycolmap: incremental SfM ("colmap") and global SfM ("glomap").
 
 Both share one front end: the scene's images are written as PNG to a temporary workspace, SIFT features are
-extracted on the CPU with the scene's known intrinsics (PINHOLE, one COLMAP camera per distinct K), all pairs
-are matched exhaustively with geometric verification, and the mapper runs with the intrinsics held fixed.
+extracted on the CPU with the scene's known intrinsics (PINHOLE, one COLMAP camera per distinct K), the pairs
+methods.sfm.pairs selects (every pair up to `pairs_exhaustive_max` views, as sfm) are matched with geometric
+verification, and the mapper runs with the intrinsics held fixed.
 The largest reconstruction is returned; images it does not contain are unregistered. The result carries its
 points' observations as `tracks` (point index, scene image index, u, v in harness pixels) and COLMAP's own model
 as text files in `artifacts` under "colmap_model/".
@@ -28,16 +29,18 @@ import numpy as np
 
 from harness.core.geometry import invert_pose, make_pose
 from harness.core.method import Method, MethodResult, StageTimer
-from harness.core.options import Options, option
+from harness.core.options import option
 from harness.core.tempdirs import run_tempdir
+from methods.sfm.pairs import PairSelectionOptions, select_pairs
 
 # COLMAP pixel (0.5, 0.5) is the centre of the top-left pixel; the harness puts it at (0, 0).
 COLMAP_PIXEL_OFFSET = 0.5
 
 
 @dataclass(frozen=True)
-class ColmapFrontEndOptions(Options):
-    """Options both baselines share: features, matching, verification, logging, and the mapper's model size."""
+class ColmapFrontEndOptions(PairSelectionOptions):
+    """Options both baselines share: pairs to match (as sfm's), features, matching, verification, logging, and
+    the mapper's model size."""
 
     max_num_features: int = option(8192, "SIFT features per image", minimum=1)
     max_image_size: int = option(-1, "-1: full resolution; else downscale inside COLMAP (intrinsics follow) [px]",
@@ -186,12 +189,27 @@ class _ColmapBase(Method):
             verification.min_num_inliers = opts.min_num_inliers
             verification.ransac.max_error = opts.max_error_px
             verification.ransac.random_seed = self.seed
-            pycolmap.match_exhaustive(
-                db_path,
-                matching_options=matching,
-                verification_options=verification,
-                device=pycolmap.Device.cpu,
-            )
+            pairs = select_pairs(inputs.images, opts)  # the same pairs sfm matches
+            if len(pairs) == n * (n - 1) // 2:
+                pycolmap.match_exhaustive(
+                    db_path,
+                    matching_options=matching,
+                    verification_options=verification,
+                    device=pycolmap.Device.cpu,
+                )
+            else:
+                pair_list = workspace / "pairs.txt"
+                pair_list.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+                pairing = pycolmap.ImportedPairingOptions()
+                pairing.match_list_path = pair_list
+                pycolmap.match_image_pairs(
+                    db_path,
+                    matching_options=matching,
+                    pairing_options=pairing,
+                    verification_options=verification,
+                    device=pycolmap.Device.cpu,
+                )
+            rec.log_text(f"{self.name}: matching {len(pairs)} of {n * (n - 1) // 2} pairs (pairs={opts.pairs})")
         with pycolmap.Database.open(db_path) as db:
             n_pairs = db.num_verified_image_pairs()
         rec.log_text(f"{self.name}: {n_pairs} verified pairs in {timer.times['matching']:.1f} s")
@@ -205,13 +223,14 @@ class _ColmapBase(Method):
         if not models:
             rec.log_text(f"{self.name}: no reconstruction", level="WARN")
             result = MethodResult.empty(n)
-            result.stats = {"n_models": 0, "n_points": 0, "n_verified_pairs": int(n_pairs),
+            result.stats = {"n_models": 0, "n_points": 0, "n_matched_pairs": len(pairs), "n_verified_pairs": int(n_pairs),
                             "failure": "no reconstruction"}
             result.time_s = dict(timer.times)
             return result
         recon = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
         result = self._result_from_reconstruction(recon, index_of, inputs.K, workspace / "model_text")
         result.stats["n_models"] = len(models)
+        result.stats["n_matched_pairs"] = len(pairs)
         result.stats["n_verified_pairs"] = int(n_pairs)
         result.time_s = dict(timer.times)
         return result

@@ -138,6 +138,19 @@ def test_tracks_reproject_and_model_files_are_kept(cls, synthetic_scene):
     assert model.num_points3D() == len(result.points) and model.num_reg_images() == result.registered.sum()
 
 
+def test_selected_pairs_are_the_ones_matched(synthetic_scene):
+    """pairs=sequential: COLMAP matches exactly the pairs methods.sfm.pairs selects (match_image_pairs)."""
+    from methods.sfm.pairs import select_pairs
+
+    options = ColmapIncremental.resolve("fast", {"pairs": "sequential", "pairs_window": 2, "pairs_retrieval": 1})
+    expected = select_pairs(synthetic_scene.images, options)
+    assert len(expected) < 28
+    result = run_on_scene(ColmapIncremental(options), synthetic_scene)
+    assert result.stats["n_matched_pairs"] == len(expected)
+    assert 0 < result.stats["n_verified_pairs"] <= len(expected)
+    assert result.registered.all()
+
+
 @pytest.mark.parametrize("cls", METHODS)
 def test_same_seed_gives_same_poses(cls, synthetic_scene):
     # All cores: image ids must not depend on thread timing (they did before images were imported first).

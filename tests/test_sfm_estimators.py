@@ -281,3 +281,27 @@ def test_bundle_adjustment_noise_and_outliers():
     for c in range(2, len(Ts)):
         # the same problem without outliers and without a robust loss gives 0.1-0.3 deg
         assert np.degrees(rotation_angle_between(res.cam_from_world[c, :3, :3], Ts[c, :3, :3])) < 0.5
+
+
+def test_pair_selection_sequential_quadratic_and_retrieval():
+    from methods.sfm.pairs import exhaustive_pairs, retrieval_pairs, select_pairs, sequential_pairs
+
+    assert len(exhaustive_pairs(6)) == 15
+    seq = sequential_pairs(40, 3)
+    # window 3 and quadratic steps 1, 2, 4 (< 2^3): never 5 apart, 4 apart only by the quadratic rule
+    assert (0, 3) in seq and (0, 4) in seq and (0, 5) not in seq and (36, 39) in seq
+    assert all(j - i in (1, 2, 3, 4) for i, j in seq)
+    # retrieval: a ring whose last image is the first one again finds that loop
+    rng = np.random.default_rng(0)
+    base = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(12)]
+    images = base[:11] + [base[0].copy()]
+    loop = retrieval_pairs(images, 1, exclude=sequential_pairs(12, 2))
+    assert (0, 11) in loop and all(i < j for i, j in loop)
+
+    class Opts:
+        pairs, pairs_exhaustive_max, pairs_window, pairs_retrieval = "auto", 12, 2, 1
+
+    assert select_pairs(images, Opts) == exhaustive_pairs(12)
+    Opts.pairs_exhaustive_max = 11
+    chosen = select_pairs(images, Opts)
+    assert chosen == sorted(set(chosen)) and (0, 11) in chosen and len(chosen) < 66

@@ -36,16 +36,17 @@ import numpy as np
 from harness.core.errors import HarnessError
 from harness.core.geometry import invert_pose
 from harness.core.method import Method, MethodResult, StageTimer
-from harness.core.options import Options, option
+from harness.core.options import option
 from methods.sfm.features import (
     correspondences_from_given_matches, match_all_pairs, sift_features, verify_all,
 )
 from methods.sfm.incremental import IncrementalMapper
+from methods.sfm.pairs import PairSelectionOptions, select_pairs
 from methods.sfm.visual import log_matches
 
 
 @dataclass(frozen=True)
-class SfMOptions(Options):
+class SfMOptions(PairSelectionOptions):
     front_end: str = option("auto", "auto (the given matches if the scene has them, else SIFT) | sift | matches",
                             choices=("auto", "sift", "matches"))
     n_features: int = option(8000, "SIFT features per image (0: every feature found)", minimum=0)
@@ -141,7 +142,9 @@ class SfM(Method):
                 corr, raw = correspondences_from_given_matches(inputs.matches, n)
         with timer("matching"):
             if front == "sift":
-                raw = match_all_pairs(corr, opts.ratio, opts.mutual, workers=opts.threads)
+                pairs = select_pairs(inputs.images, opts)  # the same pairs the COLMAP baselines match
+                rec.log_text(f"sfm: matching {len(pairs)} of {n * (n - 1) // 2} pairs (pairs={opts.pairs})")
+                raw = match_all_pairs(corr, opts.ratio, opts.mutual, pairs=pairs, workers=opts.threads)
             verify_all(corr, raw, inputs.K, opts.verify, opts.verify_threshold_px, opts.min_pair_inliers, rng,
                        max_h_ratio=opts.max_h_ratio, workers=opts.threads, seed=self.seed)
         self._log_matches(inputs, corr, rec)
@@ -156,6 +159,7 @@ class SfM(Method):
         stats = {
             "mean_reproj_error_px": float(r.stats.get("mean_reproj_error_px", float("nan"))),
             "n_points": int(len(pts)),
+            "n_matched_pairs": int(len(corr.pairs)),
             "n_verified_pairs": int(n_good),
             "n_ba": int(mapper.n_ba),
             "n_tracks": int(mapper.tracks.n_tracks),
