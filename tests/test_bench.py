@@ -187,6 +187,18 @@ def test_resume_runs_only_what_has_no_finished_result(shift, tmp_path):
     assert _files(folder) == before
 
 
+def test_ctrl_c_in_a_bench_says_how_to_go_on(shift, toy_registered, tmp_path):
+    res = invoke(["bench", "--methods", "shift,toy", "--datasets", "synthetic-forward", *TINY_ARGS,
+                  "--set", "toy.fault=sigint", "--device", "cpu", "--out", str(tmp_path)])
+    assert res.exit_code == 130, res.output
+    (folder,) = tmp_path.iterdir()
+    last = res.stderr.strip().splitlines()[-1]
+    assert last == (f"interrupted: 1 of 2 runs have their results in {folder}; go on with the same command and "
+                    f"--resume {folder}")
+    statuses = sorted(json.loads(p.read_text())["status"] for p in folder.rglob("s0-*.json"))
+    assert statuses == ["interrupted", "ok"]
+
+
 def test_resume_reruns_an_interrupted_run_over_its_files(shift, tmp_path):
     _, _, folder = bench.bench(["shift"], ["synthetic-forward"], [0], overrides=dict(TINY), out_dir=tmp_path,
                                device="cpu")

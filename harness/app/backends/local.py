@@ -6,8 +6,8 @@ library starts for "every core", share only its cores) and, on CUDA, to one GPU 
 torch starts); a run that declares a GPU waits for a worker whose GPU is free. The driver hands each idle worker
 the next run and waits for any result or any worker's death. A worker that dies (a crash in a native library, the
 OOM killer) fails only the run it held: that run goes to a fresh worker up to `retries` more times, then becomes a
-failed row naming the exit status. SIGTERM and SIGHUP to the driver end the bench like Ctrl-C: the workers are
-told, write their runs as interrupted, and the interrupt propagates.
+failed row naming the exit status. SIGTERM and SIGHUP to the driver end the bench like Ctrl-C (between runs too):
+the workers are told, write their runs as interrupted, and the interrupt propagates.
 """
 
 from __future__ import annotations
@@ -112,12 +112,12 @@ class LocalBackend:
     def run(self, runs: list[PlannedRun], bench_dir: Path, on_result: Callable[[PlannedRun, dict], None]) -> None:
         """Run `runs` (their files go to their request's out_dir, the bench folder); `on_result(run, result)` as
         each ends, exactly once per run."""
-        if self.jobs == 1 or len(runs) == 1:
-            for run in runs:
-                on_result(run, execute_run(run))
-            return
         with _terminations_as_interrupts():
-            self._run_in_workers(runs, on_result)
+            if self.jobs == 1 or len(runs) == 1:
+                for run in runs:
+                    on_result(run, execute_run(run))
+            else:
+                self._run_in_workers(runs, on_result)
 
     def _slots(self, n_workers: int, n_gpus: int) -> list[_Worker]:
         cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []

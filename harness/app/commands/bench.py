@@ -8,6 +8,7 @@ printed at the end. Exit status 1 when a run did not end ok.
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -100,16 +101,27 @@ def run_plan(make_variants, datasets: list[str], *, seeds, sets, device, out_dir
                           if resume else ""), err=True)
             return
         if skipped:
-            err.print(f"resuming {planned.bench_dir}: {skipped} of {len(planned.runs)} runs finished, skipped")
+            err.print(f"resuming {planned.bench_dir}: {skipped} of {len(planned.runs)} runs finished, skipped",
+                      markup=False, highlight=False, soft_wrap=True)
+        ended: list[dict] = []
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=False) as bar:
             task = bar.add_task(f"runs ({runner_backend.describe()})", total=len(planned.pending))
 
             def progress(res: dict) -> None:
-                bar.console.print("  " + _result_line(res), markup=False, highlight=False)
+                ended.append(res)
+                bar.console.print("  " + _result_line(res), markup=False, highlight=False, soft_wrap=True)
                 bar.advance(task)
 
-            results, table = bench_mod.run_bench(planned, runner_backend, progress)
+            try:
+                results, table = bench_mod.run_bench(planned, runner_backend, progress)
+            except KeyboardInterrupt as exc:  # the runs that ended are on disk: say how to go on
+                signum = getattr(exc, "signum", signal.SIGINT)
+                bar.stop()
+                err.print(f"interrupted: {skipped + len(ended)} of {len(planned.runs)} runs have their results in "
+                          f"{planned.bench_dir}; go on with the same command and --resume {planned.bench_dir}",
+                          markup=False, highlight=False, soft_wrap=True)
+                sys.exit(128 + int(signum))
     click.echo(table)
     click.echo(f"\nbench written to {planned.bench_dir} (table.md, results.json, one .rrd/.json/.npz "
                f"per run)", err=True)
