@@ -160,3 +160,17 @@ def test_view_web_serves_the_page(runs_dir, tmp_path):
     # the server is gone with it: nothing answers on its port any more
     with pytest.raises(OSError):
         urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=3)
+
+
+def test_no_graphics_adapter_is_one_line(runs_dir, tmp_path):
+    """Where the viewer finds no Vulkan driver (here: pointed at none), snapshot says why in one line, exit 2."""
+    import os
+
+    js = _run(runs_dir, "flow-essential", preset="test")
+    env = {**os.environ, "VK_ICD_FILENAMES": str(tmp_path / "no-driver.json"), "WGPU_BACKEND": "vulkan"}
+    out = subprocess.run([sys.executable, "-m", "harness.app.cli", "snapshot", str(js), "-o", str(tmp_path / "x.png")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "headless Rerun viewer could not start" in lines[0] and "install-viewer-deps" in lines[0]
+    assert not (tmp_path / "x.png").exists()

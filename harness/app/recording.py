@@ -103,6 +103,8 @@ MAX_FRAME_ROWS = 20
 ORDERED_FORMATS = frozenset({"synthetic", "llff", "strecha", "middlebury"})
 # Error segments: green at <= 0.1% of the reference spread, yellow at ~1%, red at >= 10% (log scale).
 ERROR_COLOR_RANGE = (1e-3, 1e-1)
+# The own-frame view is narrower than the comparison: its eye stands this many camera spreads back (view_eye).
+RAW_VIEW_SPREADS = 5.0
 # Aligned points are shown within this many times the median distance of the points from the cameras' centre.
 POINT_RADIUS_MEDIANS = 3.0
 
@@ -268,13 +270,14 @@ def points_near_cameras(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return finite & (d <= radius)
 
 
-def view_eye(world_from_cam: np.ndarray) -> dict | None:
+def view_eye(world_from_cam: np.ndarray, distance_spreads: float = 3.5) -> dict | None:
     """Where the comparison view's eye starts, from the reference cameras (N, 4, 4): a dict of position,
     look_target and eye_up (world coordinates), or None for fewer than 2 finite cameras.
 
     Up is the cameras' mean image-up direction (-y of the OpenCV camera), so Blender's z-up world stands upright
     too. Forward-facing captures (the cameras look one way) are seen from behind, above and beside the cameras;
-    rings and orbits from above at an angle. The distance frames the cameras with their frusta."""
+    rings and orbits from above at an angle. The eye is `distance_spreads` RMS camera spreads from its target: enough
+    to frame the cameras with their frusta in a wide view (the own-frame view, narrower, takes 5)."""
     poses = np.asarray(world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
     poses = poses[np.isfinite(poses).reshape(len(poses), -1).all(axis=1)]
     if len(poses) < 2:
@@ -293,7 +296,7 @@ def view_eye(world_from_cam: np.ndarray) -> dict | None:
         forward = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
     forward /= np.linalg.norm(forward)
     side = np.cross(forward, up)
-    distance = 3.5 * spread
+    distance = distance_spreads * spread
     if facing > 0.5:  # forward-facing: behind, above and beside the cameras, looking a little past them
         direction = -0.7 * forward + 0.55 * up + 0.45 * side
         target = centre + forward * spread
@@ -634,7 +637,7 @@ class Recorder:
         registered = np.asarray(result.registered, dtype=bool) & np.isfinite(poses).reshape(len(poses), -1).all(1)
         sizes = [scene.image_size(i) for i in range(scene.n_images)]
         K = result.K if result.K is not None else scene.K
-        self._raw_eye = view_eye(poses[registered])
+        self._raw_eye = view_eye(poses[registered], distance_spreads=RAW_VIEW_SPREADS)
         sim3 = None
         if self._reference is not None and registered.sum() >= 3:
             from harness.core.metrics import align_sim3

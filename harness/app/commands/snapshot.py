@@ -69,14 +69,18 @@ def _output_to(path: Path) -> Iterator[None]:
             os.close(fd)
 
 
-def _log_tail(path: Path, lines: int = 3) -> str:
+def _log_tail(path: Path) -> str:
+    """The viewer's reason for stopping, from its log: the panic line, else the last error, else the last line."""
     try:
-        text = path.read_text(errors="replace")
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return ""
-    interesting = [ln.strip() for ln in text.splitlines() if ln.strip() and ("ERROR" in ln or "panic" in ln.lower()
-                                                                             or "error" in ln.lower())]
-    return " | ".join((interesting or text.splitlines())[-lines:])[:400]
+    for pick in (lambda ln: "panicked at" in ln,
+                 lambda ln: ("ERROR" in ln or "error:" in ln.lower()) and "XDG_RUNTIME_DIR" not in ln):
+        found = [ln for ln in lines if pick(ln)]
+        if found:
+            return found[0][:400]
+    return lines[-1][:400] if lines else ""
 
 
 @contextlib.contextmanager
@@ -261,7 +265,7 @@ def bench_blueprint(runs: list[dict]) -> Any:
     per method, the 2D views the recordings have, the metrics and every method's scores."""
     import numpy as np
 
-    from harness.app.recording import comparison_blueprint, read_rrd_rows, view_eye
+    from harness.app.recording import RAW_VIEW_SPREADS, comparison_blueprint, read_rrd_rows, view_eye
 
     methods = list(dict.fromkeys(str(r["method"]) for r in runs))
     eye, reference, raw_eyes = None, False, {}
@@ -274,7 +278,7 @@ def bench_blueprint(runs: list[dict]) -> Any:
                 reference = True
                 eye = view_eye(np.asarray(data["ref_world_from_cam"], np.float64))
             poses, registered = np.asarray(data["world_from_cam"], np.float64), np.asarray(data["registered"], bool)
-            raw_eyes[str(run["method"])] = view_eye(poses[registered])
+            raw_eyes[str(run["method"])] = view_eye(poses[registered], distance_spreads=RAW_VIEW_SPREADS)
     entities: set[str] = set()
     timelines: set[str] = set()
     metric_timelines: set[str] = set()
