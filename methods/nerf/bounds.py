@@ -131,7 +131,7 @@ def ndc_extent(world_from_cam: np.ndarray, K: np.ndarray, size_wh: tuple[int, in
     extent = 1.0
     for T, Ki in zip(world_from_cam, K):
         dirs = corners @ np.linalg.inv(Ki).T  # (4, 3), unit camera depth
-        for depth in (near, far):
+        for depth in (near, far if np.isfinite(far) else 1e6 * near):  # far = inf: the direction's limit
             p_world = dirs * depth @ T[:3, :3].T + T[:3, 3]
             p_ref = p_world @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
             z = np.maximum(p_ref[:, 2], 1e-9)

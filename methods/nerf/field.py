@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from methods.nerf.encoding import c2f_weights, positional_encoding
 
@@ -37,8 +38,11 @@ class MLPField(torch.nn.Module):
 
     def forward(self, x: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
         w = c2f_weights(alpha, self.n_bands, x.device)
-        out = self.mlp(positional_encoding(x, self.n_bands, w))
-        return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
+        with record_function("nerf.encode"):
+            enc = positional_encoding(x, self.n_bands, w)
+        with record_function("nerf.decode"):
+            out = self.mlp(enc)
+            return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
 
 
 class GridField(torch.nn.Module):
@@ -77,8 +81,11 @@ class GridField(torch.nn.Module):
         return torch.cat(feats, -1)
 
     def forward(self, x: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.decoder(self.features(x, alpha))
-        return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
+        with record_function("nerf.encode"):
+            feats = self.features(x, alpha)
+        with record_function("nerf.decode"):
+            out = self.decoder(feats)
+            return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
 
 
 def smooth_position_gradient(x: torch.Tensor, resolution: int) -> torch.Tensor:
@@ -136,7 +143,8 @@ class TriplaneField(torch.nn.Module):
                 feats.append(x.new_zeros(x.shape[0], self.d_level))
                 continue
             xl = smooth_position_gradient(x, self.resolutions[level]) if self.smooth_grad else x
-            coords = torch.stack([xl[:, [0, 1]], xl[:, [0, 2]], xl[:, [1, 2]]])[:, None]  # (3, 1, P, 2)
+            # (3, 1, P, 2): the xy, xz, yz planes; slices, not index lists (whose backward is a scatter)
+            coords = torch.stack([xl[:, :2], xl[:, ::2], xl[:, 1:]])[:, None]
             f = F.grid_sample(planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
             f = f.view(3, self.channels, -1)
             f = f.prod(0) if self.combine == "product" else f.reshape(3 * self.channels, -1)
@@ -144,8 +152,11 @@ class TriplaneField(torch.nn.Module):
         return torch.cat(feats, -1)
 
     def forward(self, x: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.decoder(self.features(x, alpha))
-        return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
+        with record_function("nerf.encode"):
+            feats = self.features(x, alpha)
+        with record_function("nerf.decode"):
+            out = self.decoder(feats)
+            return F.softplus(out[:, 0] - 1.0), torch.sigmoid(out[:, 1:])
 
 
 def make_field(kind: str, config: dict, seed: int) -> torch.nn.Module:

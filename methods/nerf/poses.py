@@ -19,45 +19,22 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from kornia.geometry.liegroup import Se3
 
 from harness.core.geometry import se3_exp as se3_exp_np
 
 
-def hat_torch(v: torch.Tensor) -> torch.Tensor:
-    """Skew matrices (..., 3, 3) of vectors (..., 3)."""
-    zero = torch.zeros_like(v[..., 0])
-    return torch.stack([
-        torch.stack([zero, -v[..., 2], v[..., 1]], -1),
-        torch.stack([v[..., 2], zero, -v[..., 0]], -1),
-        torch.stack([-v[..., 1], v[..., 0], zero], -1),
-    ], -2)
-
-
-def _taylor_coeffs(theta: torch.Tensor):
-    """sin(t)/t, (1-cos t)/t^2, (t - sin t)/t^3 with series near 0 (keeps gradients finite at xi = 0)."""
-    small = theta < 1e-3
-    th = torch.where(small, torch.ones_like(theta), theta)
-    t2 = theta * theta
-    a = torch.where(small, 1 - t2 / 6 + t2 * t2 / 120, torch.sin(th) / th)
-    b = torch.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - torch.cos(th)) / (th * th))
-    c = torch.where(small, 1.0 / 6 - t2 / 120 + t2 * t2 / 5040, (th - torch.sin(th)) / (th * th * th))
-    return a, b, c
-
-
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
-    """Twists (..., 6) [rho, omega] -> rigid transforms (..., 4, 4); equals harness.core.geometry.se3_exp."""
-    rho, omega = xi[..., :3], xi[..., 3:]
-    theta = omega.norm(dim=-1, keepdim=True)[..., None]  # (..., 1, 1)
-    W = hat_torch(omega)
-    W2 = W @ W
-    a, b, c = _taylor_coeffs(theta)
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(W.shape)
-    R = eye + a * W + b * W2
-    V = eye + b * W + c * W2
-    t = (V @ rho[..., None])[..., 0]
-    bottom = torch.zeros(xi.shape[:-1] + (1, 4), dtype=xi.dtype, device=xi.device)
-    bottom[..., 0, 3] = 1.0
-    return torch.cat([torch.cat([R, t[..., None]], -1), bottom], -2)
+    """Twists (..., 6) [rho, omega] -> rigid transforms (..., 4, 4); equals harness.core.geometry.se3_exp.
+
+    kornia's Se3.exp (same [rho, omega] order, V-matrix translation), whose gradient at xi = 0 is finite and
+    exact: the corrections start there.
+    """
+    shape = xi.shape[:-1]
+    out = Se3.exp(xi.reshape(-1, 6)).matrix().reshape(shape + (4, 4))
+    # Se3 keeps its translation as module state, which marks the result as requiring grad even for a constant
+    # input: a constant twist gives a constant transform
+    return out if xi.requires_grad else out.detach()
 
 
 class PoseCorrections(torch.nn.Module):
@@ -69,14 +46,19 @@ class PoseCorrections(torch.nn.Module):
     point it looks at (for an object-centric scene, the object) and rho shifts it. The same manifold as d = 0,
     but the weak direction (orbit: only parallax changes) and the strong one (image shift) fall on separate
     coordinates, which suits Adam's per-coordinate steps far better than pan/translate mixed together.
+    trans_scale: the twist's translation is trans_scale * xi[:3] (its rotation xi[3:]): Adam moves every
+    coordinate of xi by about its learning rate per step, so this sets the translation step (in scene units)
+    against the rotation step (radians).
     forward(indices (R,)) -> world_from_cam (R, 4, 4) float32, differentiable in the corrections.
     """
 
-    def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray, pivot_depth: np.ndarray | None = None):
+    def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray, pivot_depth: np.ndarray | None = None,
+                 trans_scale: float = 1.0):
         super().__init__()
         n = len(world_from_cam_init)
         self.register_buffer("init", torch.as_tensor(np.asarray(world_from_cam_init), dtype=torch.float32))
         self.register_buffer("free", torch.as_tensor(~np.asarray(fixed, bool), dtype=torch.float32)[:, None])
+        self.register_buffer("scale", torch.tensor([trans_scale] * 3 + [1.0] * 3, dtype=torch.float32))
         P = torch.eye(4).repeat(n, 1, 1)
         if pivot_depth is not None:
             P[:, 2, 3] = torch.as_tensor(np.asarray(pivot_depth), dtype=torch.float32)
@@ -86,13 +68,17 @@ class PoseCorrections(torch.nn.Module):
         self.register_buffer("pivot_inv", P_inv)
         self.xi = torch.nn.Parameter(torch.zeros(n, 6))
 
+    def twists(self) -> torch.Tensor:
+        """The corrections (N, 6) [rho, omega] in scene units and radians (zero for fixed images)."""
+        return self.xi * self.scale * self.free
+
     def all(self) -> torch.Tensor:
         """Current world_from_cam (N, 4, 4)."""
-        return self.init @ self.pivot @ se3_exp(self.xi * self.free) @ self.pivot_inv
+        return self.init @ self.pivot @ se3_exp(self.twists()) @ self.pivot_inv
 
     def forward(self, indices: torch.Tensor) -> torch.Tensor:
-        corr = se3_exp(self.xi[indices] * self.free[indices])
-        return self.init[indices] @ self.pivot[indices] @ corr @ self.pivot_inv[indices]
+        # one exponential per camera, then a gather per ray (R rays share N << R cameras)
+        return self.all()[indices]
 
 
 def perturb_poses(world_from_cam: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
