@@ -350,7 +350,7 @@ def test_recording_has_camera_steps_renders_and_curves(tmp_path):
     rows = read_rrd_rows(path)
     view = 2  # the middle training image
     for entity in ["metrics/eval/barf_rot_deg", "metrics/loss", "metrics/psnr_train", "metrics/c2f_alpha",
-                   f"render/{view}/rgb", f"render/{view}/depth", "world/barf/cam_1"]:
+                   f"render/{view}/rgb", f"render/{view}/depth", "raw/barf/cameras"]:
         assert rows.get(entity, {}).get("step", 0) >= 2, entity
     curve = probe.summary()["curves"]["barf"]
     assert curve["step"] == [0, 10, 20] and all(np.isfinite(curve["barf_rot_deg"]))
@@ -494,7 +494,10 @@ def test_ndc_bounds_sources_of_an_init_run():
     assert 0.7 * 18 < res.stats["ndc_near"] < 18 < res.stats["ndc_far"] < 1.3 * 18  # init's scale, not 6
     res = run(without_points, init="nopts.json")
     assert res.stats["ndc_bounds_source"] == "flow" and res.stats["ndc_near"] < 18 < res.stats["ndc_far"]
-    res = run(None, init="identity")
+    res = run(None, init="identity")  # every camera at the first: near = 1 is the unit, far = infinity
+    assert res.stats["ndc_bounds_source"] == "unbounded" and res.stats["ndc_near"] == 1.0
+    assert res.stats["ndc_far"] is None
+    res = run(None, init="identity", ndc_bounds="scene")  # the dataset's LLFF bounds, asked for
     assert res.stats["ndc_bounds_source"] == "scene" and res.stats["ndc_near"] == pytest.approx(4.5)
     with pytest.raises(HarnessError, match="ndc_bounds=scene"):
         run(with_points, init="pts.json", ndc_bounds="scene")
@@ -509,3 +512,66 @@ def test_pose_prior_holds_poses_near_the_init():
             tr.step()
         moved[prior] = float(tr.poses.xi.detach()[1:].norm(dim=-1).mean())
     assert moved[0.0] > 0 and moved[1e4] < 0.5 * moved[0.0]
+
+
+# --------------------------------------------------------------------------------------------------
+# issue 15: occupancy culling, identity start on forward-facing scenes, refinement at the init's resolution
+
+
+class _BallField(torch.nn.Module):
+    """Density 50 inside the ball |x| < 0.3 (colour from the position), 0 outside; the fields' interface."""
+
+    n_c2f = 1
+
+    def forward(self, x: torch.Tensor, alpha: float):
+        inside = (x.norm(dim=-1) < 0.3).float()
+        return 50.0 * inside, 0.5 + 0.5 * torch.tanh(x)
+
+
+def test_occupancy_grid_marks_only_empty_cells_empty():
+    from methods.nerf.occupancy import OccupancyGrid
+
+    grid = OccupancyGrid(16, 0.01, lambda x: torch.full_like(x[:, 0], 0.1), torch.device("cpu"), seed=0)
+    assert grid.occupied_fraction() == 1.0  # nothing culled before the first refresh
+    grid.refresh(lambda x: _BallField()(x, 1.0)[0])
+    pts = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0], [0.9, 0.9, 0.9], [-0.8, 0.1, 0.5], [5.0, 5.0, 5.0]])
+    assert grid.mask(pts).tolist() == [True, True, False, False, False]  # outside the cube: clamped to a corner
+    # the ball's cells plus a one-cell dilation: a small share of the cube
+    assert 0.005 < grid.occupied_fraction() < 0.1
+
+
+def test_occupancy_culling_renders_the_same_as_evaluating_every_sample():
+    tr = _tiny_trainer()
+    tr.cfg = {**tr.cfg, "occupancy": True, "occupancy_resolution": 32, "occupancy_threshold": 1e-4,
+              "occupancy_start": 0.0, "occupancy_every": 4}
+    from methods.nerf.occupancy import OccupancyGrid
+
+    tr.field = _BallField()
+    tr.occupancy = OccupancyGrid(32, 1e-4, tr._sample_spacing, tr.device, seed=0)
+    idx = torch.arange(tr.h * tr.w) % tr.n
+    pix = torch.arange(tr.h * tr.w)
+    poses = tr.poses(idx)
+    full = tr.render_rays(tr.uv[pix], idx, poses, tr.intrinsics(idx), False, 1.0)
+    tr._update_occupancy()
+    assert tr.occupancy_active
+    drawn, evaluated = tr.samples_drawn, tr.samples_evaluated
+    culled = tr.render_rays(tr.uv[pix], idx, poses, tr.intrinsics(idx), False, 1.0)
+    assert tr.samples_evaluated - evaluated < 0.2 * (tr.samples_drawn - drawn)  # most samples were skipped
+    assert torch.allclose(full["rgb"], culled["rgb"], atol=1e-6)  # ...and they held nothing
+
+
+def test_blurred_targets_fall_to_the_images():
+    tr = _tiny_trainer(steps=10)
+    tr.cfg = {**tr.cfg, "blur_start": 2.0, "blur_end": 0.5}
+    tr.blur_sigmas, tr.blurred = tr._blur_pyramid(tr.images.view(tr.n, tr.h, tr.w, 3).numpy(), 2.0)
+    assert tr.blur_sigmas == [2.0, 1.0, 0.5, 0.0]
+    idx, pix = torch.arange(4), torch.tensor([0, 30, 70, 143])
+    sharp = tr.images[idx, pix]
+    assert torch.allclose(tr.targets(idx, pix), tr.blurred[0, idx, pix])  # step 0: the most blurred level
+    tr.it = 2  # sigma 2 * (1 - 0.2 / 0.5) = 1.2: between the 2 px and 1 px levels
+    assert tr.blur_sigma() == pytest.approx(1.2)
+    assert torch.allclose(tr.targets(idx, pix), 0.2 * tr.blurred[0, idx, pix] + 0.8 * tr.blurred[1, idx, pix])
+    tr.it = 5
+    assert torch.equal(tr.targets(idx, pix), sharp)  # from blur_end on: the images themselves
+    # blurring lowers the contrast of random pixels
+    assert tr.blurred[0].std() < 0.5 * tr.images.std()

@@ -2,7 +2,8 @@
 coarse-to-fine) and `nerf` (poses frozen). One base class; the three differ in three switches.
 
 Initial poses (`init`):
-  identity         every camera at the world origin looking along +z (BARF's LLFF protocol; use space=ndc)
+  identity         every camera at the first camera: the world origin looking along +z (BARF's LLFF protocol;
+                   use space=ndc: near = 1 is then the unit of length and far = infinity, ndc_bounds=unbounded)
   noise            reference @ se3_exp(n), n ~ N(0, init_noise^2 I_6) (BARF's Blender protocol, see poses.py);
                    declares the reference poses
   reference        the scene's reference poses (nerf's default: known poses); declares the reference poses
@@ -55,11 +56,13 @@ class NerfOptions(Options):
     far: float = option(0.0, "ndc: > 0 = this far depth, 0 = from ndc_bounds", minimum=0.0)
     ndc_extent: float = option(0.0, "ndc: NDC x, y are divided by this (0 = auto: every training frustum inside "
                                "the field)", minimum=0.0)
-    ndc_bounds: str = option("auto", "ndc near/far source: scene (LLFF bounds), points (the init run's), flow "
-                             "(dense flow triangulated with the initial poses); auto: scene for init=identity/"
-                             "reference/noise, else points when the init run has >= 100, else flow",
-                             choices=("auto", "scene", "points", "flow"))
-    max_size: int = option(100, "training images are area-downsampled so that max(H, W) <= max_size", minimum=1)
+    ndc_bounds: str = option("auto", "ndc near/far source: unbounded (near = 1 is the unit, far = infinity: "
+                             "NeRF's NDC), scene (the dataset's LLFF bounds), points (the init run's), flow (dense "
+                             "flow triangulated with the initial poses); auto: unbounded for init=identity, scene "
+                             "for reference/noise, else points when the init run has >= 100, else flow",
+                             choices=("auto", "unbounded", "scene", "points", "flow"))
+    max_size: int = option(100, "training images are area-downsampled so that max(H, W) <= max_size (0: as "
+                           "loaded, the resolution an init stage such as sfm worked at)", minimum=0)
     field: str = option("triplane", "radiance field: triplane (K-Planes style), grid (dense 3D grids) or mlp "
                         "(BARF's positional-encoding MLP)", choices=("triplane", "grid", "mlp"))
     grid_resolutions: list[int] = option([16, 32, 64, 128], "triplane / grid: resolution of each level, coarse to "
@@ -81,8 +84,22 @@ class NerfOptions(Options):
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
     lr_pose_end: float = option(2e-4, "pose learning rate at the end", minimum=1e-12)
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
-    pose_prior: float = option(0.0, "weight of sum(xi^2) (mean over cameras) added to the MSE: holds poses near "
-                               "the init", minimum=0.0)
+    pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
+                               "MSE: holds poses near the init", minimum=0.0)
+    pose_trans_scale: float = option(0.0, "translation step against the rotation step (twist translation = this "
+                                     "x the learned parameter; ndc units: near = 1); 0 = auto: 1/16 in ndc, 1 in "
+                                     "box", minimum=0.0)
+    occupancy: bool = option(False, "skip samples in cells an occupancy grid marks empty (fewer field calls)")
+    occupancy_resolution: int = option(64, "occupancy grid cells per side", minimum=2)
+    occupancy_threshold: float = option(0.005, "a cell is empty when a sample there would have opacity below "
+                                        "this", minimum=0.0, maximum=1.0)
+    occupancy_start: float = option(0.05, "fraction of the run before samples are culled", minimum=0.0,
+                                    maximum=1.0)
+    occupancy_every: int = option(16, "steps between occupancy-grid refreshes", minimum=1)
+    blur_start: float = option(0.0, "coarse-to-fine in image space: the training targets are blurred by this "
+                               "Gaussian sigma [px of the training images] at step 0, less and less until "
+                               "blur_end (0: off)", minimum=0.0)
+    blur_end: float = option(0.5, "fraction of the run where the targets' blur reaches 0", minimum=0.0, maximum=1.0)
     c2f_start: float = option(0.0, "coarse-to-fine: fraction of the run where the bands start to open (barf)",
                               minimum=0.0, maximum=1.0)
     c2f_end: float = option(0.8, "coarse-to-fine: fraction of the run where every band is open (<= c2f_start: "
@@ -211,13 +228,13 @@ class NerfBase(Method):
                     c, s = object_frame(init_poses[train])
                 else:
                     near, far, source = self._ndc_bounds(inputs, init_poses, train, K_scene, init_points)
-                    # another run's poses have an arbitrary scale: work in units where near = 1 (BARF rescales
-                    # LLFF likewise), so the translation steps mean the same whatever that scale. The dataset's
-                    # own frame (identity/reference/noise) stays in its units: the tiny preset's identity runs
-                    # on fern were tuned there (near = 1 units gave 6.99 deg instead of 1.79 deg)
-                    s = 1.0 if self._init_in_dataset_frame() else 1.0 / near
-                    near_far = (near * s, far * s)
-                    ndc_stats = {"ndc_near": near, "ndc_far": far, "ndc_bounds_source": source}
+                    # work in units where near = 1 (BARF rescales LLFF likewise): the poses' scale is arbitrary
+                    # (another run's, or none at all for identity), and in these units a translation step
+                    # (pose_trans_scale) means the same on every scene
+                    s = 1.0 / near
+                    near_far = (1.0, far * s)
+                    ndc_stats = {"ndc_near": near, "ndc_far": far if np.isfinite(far) else None,
+                                 "ndc_bounds_source": source}
                 norm_from_world = np.diag([s, s, s, 1.0])
                 norm_from_world[:3, 3] = -s * c
                 init_norm = norm_from_world @ np.where(np.isfinite(init_poses), init_poses, 0.0)
@@ -237,7 +254,12 @@ class NerfBase(Method):
                 if opts.pose_pivot == "object" and opts.space == "box":
                     # depth of the object centre (the normalised origin) along each optical axis
                     pivot = np.einsum("ni,ni->n", -init_norm[:, :3, 3], init_norm[:, :3, 2]).clip(min=0.0)
-                trainer = NerfTrainer(self.config, images, K, init_norm, train, fixed, space, self.device, self.seed,
+                # translation steps: 1/16 of the near depth per radian of rotation step in ndc (with identity on
+                # fern this is what the dataset's units gave, near 15.3: 1.79 deg, against 6.99 deg with 1);
+                # 1 in the box (cameras ~4 from the centre), where lego was tuned
+                trans_scale = opts.pose_trans_scale or (1.0 / 16.0 if opts.space == "ndc" else 1.0)
+                config = {**self.config, "pose_trans_scale": trans_scale}
+                trainer = NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, self.seed,
                                       self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
             view = int(np.flatnonzero(train)[len(np.flatnonzero(train)) // 2])
             curve = self._train(trainer, inputs, recorder, probe, train, view, norm_from_world, timer)
@@ -247,6 +269,8 @@ class NerfBase(Method):
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:
                 stats.update(ndc_stats)
+            if trainer.occupancy is not None:  # the share of the training samples the field evaluated
+                stats["samples_evaluated"] = trainer.samples_evaluated / max(trainer.samples_drawn, 1)
             K_out = None
             if self.learn_focal:
                 K_small = trainer.current_K()
@@ -269,7 +293,7 @@ class NerfBase(Method):
         for im in inputs.images:
             if im.shape[:2] != (h, w):
                 raise HarnessError(f"scene {inputs.name}: nerf methods need equal image sizes")
-        f = min(1.0, self.options.max_size / max(h, w))
+        f = 1.0 if self.options.max_size == 0 else min(1.0, self.options.max_size / max(h, w))
         nh, nw = max(1, round(h * f)), max(1, round(w * f))
         if (nh, nw) != (h, w):
             imgs = [cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in inputs.images]
@@ -287,7 +311,8 @@ class NerfBase(Method):
                     init_points: np.ndarray | None) -> tuple[float, float, str]:
         """(near, far, source) in the initial poses' units for space=ndc; never from the reference depths.
 
-        --set near/far win; else `ndc_bounds`: scene (the dataset's LLFF bounds, valid in the reference frame,
+        --set near/far win; else `ndc_bounds`: unbounded (near 1, far inf: init=identity, whose cameras all sit
+        at the first camera, so there is neither parallax to bound depths with nor a scale), scene (the dataset's LLFF bounds, valid in the reference frame,
         so only for init=identity/reference/noise, BARF's protocol), points (depths of the init stage's sparse
         points in the initial cameras) or flow (dense flow on wide-baseline pairs triangulated with the initial
         poses: any init with parallax). Percentiles with margins (bounds.bounds_from_depths).
@@ -301,13 +326,23 @@ class NerfBase(Method):
         mode = opts.ndc_bounds
         own_frame = self._init_in_dataset_frame()
         if mode == "auto":
-            if own_frame:
+            if opts.init == "identity" and near == 0 and far == 0:
+                # every camera at the first camera: no parallax to bound depths with, and no scale either
+                mode = "unbounded"
+            elif own_frame:
                 mode = "scene"
             elif init_points is not None and len(init_points) >= 100:
                 mode = "points"
             else:
                 mode = "flow"
-        if mode == "scene":
+        if mode == "unbounded":
+            # near = 1 is the unit of length, far = infinity (NeRF's NDC for LLFF): nothing to estimate, and
+            # nothing read from the dataset's bounds or the reference; the field places the scene in [1, inf)
+            lo, hi = 1.0, float("inf")
+            if near > 0 or far > 0:
+                raise HarnessError("ndc_bounds=unbounded: near/far are not used (near = 1 is the unit); "
+                                   "choose ndc_bounds=scene, points or flow to set them")
+        elif mode == "scene":
             if inputs.bounds is None:
                 raise HarnessError(f"space=ndc: scene {inputs.name} has no near/far bounds; pass --set near=... "
                                    "far=...")

@@ -5,7 +5,12 @@ spaces:
 - "box": object-centric; the field covers the cube [-bound, bound]^3 of the (normalised) world frame and rays
   are sampled between their entry and exit of that cube (no samples wasted in empty space).
 - "ndc": forward-facing; points are mapped to NDC of the initial pose of the first (fixed) camera and rays are
-  sampled uniformly in inverse depth between near and far.
+  sampled uniformly in inverse depth between near and far (far = inf: disparity down to 0).
+
+With `occupancy` on, samples in cells of the field's cube that an occupancy grid (occupancy.py) marks empty are
+never sent to the field (sigma = 0 there). The phases of a step are labelled for torch.profiler (nerf.sample,
+nerf.encode, nerf.decode, nerf.composite, nerf.backward, nerf.optimiser, nerf.occupancy; benchmarks/nerf_speed.py
+--profile prints them).
 """
 
 from __future__ import annotations
@@ -17,8 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from torch.profiler import record_function
+
 from methods.nerf.encoding import c2f_alpha
 from methods.nerf.field import make_field
+from methods.nerf.occupancy import OccupancyGrid
 from methods.nerf.poses import PoseCorrections
 from methods.nerf.rays import camera_directions, intersect_box, ndc_from_points, pixel_grid, rays_world, stratified_t
 from methods.nerf.render import composite, sample_deltas
@@ -67,14 +75,25 @@ class NerfTrainer:
         self.train_idx = torch.as_tensor(np.flatnonzero(train), device=self.device)
         self.uv = pixel_grid(h, w, self.device)
         self.edge_cdf = self._edge_cdf(images, train) if float(config.get("edge_fraction", 0.0)) > 0 else None
+        self.blur_sigmas, self.blurred = self._blur_pyramid(images, float(config.get("blur_start", 0.0)))
         self.field = make_field(config["field"], config, seed).to(self.device)
-        self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth).to(self.device)
+        self.trans_scale = float(config.get("pose_trans_scale", 1.0))
+        self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth,
+                                     self.trans_scale).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
         self.background = 1.0 if config["white_background"] else None
         self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
         pose_params = [self.poses.xi] + ([self.log_focal] if learn_focal else [])
         self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
         self.it = 0
+        self.occupancy = None
+        if bool(config.get("occupancy", False)):
+            self.occupancy = OccupancyGrid(int(config["occupancy_resolution"]), float(config["occupancy_threshold"]),
+                                           self._sample_spacing, self.device, seed)
+        self.occupancy_active = False
+        # field evaluations and nominal ray samples of the training steps so far (benchmarks report both)
+        self.samples_evaluated = 0
+        self.samples_drawn = 0
 
     def _edge_cdf(self, images: np.ndarray, train: np.ndarray) -> torch.Tensor:
         """CDF over (training image, pixel) proportional to the blurred image-gradient magnitude.
@@ -92,6 +111,41 @@ class NerfTrainer:
             weights[i] = cv2.GaussianBlur(np.hypot(gx, gy), (5, 5), 1.0) + 1e-3
         cdf = np.cumsum(weights.reshape(-1))
         return torch.as_tensor(cdf / cdf[-1], dtype=torch.float64, device=self.device)
+
+    def _blur_pyramid(self, images: np.ndarray, sigma0: float) -> tuple[list[float], torch.Tensor | None]:
+        """Gaussian-blurred copies of the images for coarse-to-fine in image space: sigmas (L,) px, halving from
+        sigma0 down to below 0.5 px, then 0; blurred (L, N, H*W, 3). sigma0 = 0: no pyramid."""
+        if sigma0 <= 0:
+            return [], None
+        import cv2
+
+        sigmas = [sigma0]
+        while sigmas[-1] / 2 >= 0.5:
+            sigmas.append(sigmas[-1] / 2)
+        levels = [np.stack([cv2.GaussianBlur(im, (0, 0), sg) for im in images]) for sg in sigmas]
+        stack = np.stack(levels + [images]).reshape(len(sigmas) + 1, self.n, self.h * self.w, 3)
+        return sigmas + [0.0], torch.as_tensor(stack, dtype=torch.float32, device=self.device)
+
+    def blur_sigma(self) -> float:
+        """The targets' current blur [px]: blur_start at step 0, falling linearly to 0 at blur_end (fraction)."""
+        if self.blurred is None:
+            return 0.0
+        end = float(self.cfg["blur_end"])
+        p = self.it / max(self.steps, 1)
+        return self.blur_sigmas[0] * max(0.0, 1.0 - p / end) if end > 0 else 0.0
+
+    def targets(self, idx: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+        """Colours (R, 3) the rays of pixels pix of images idx are fitted to: the images, or early in the run
+        (blur_start > 0) the images blurred by blur_sigma(), interpolated between the two nearest pyramid levels.
+        Blurred targets widen the basin of the photometric loss in image space as BARF's coarse-to-fine does in
+        the field's frequencies."""
+        sigma = self.blur_sigma()
+        if sigma <= 0:
+            return self.images[idx, pix]
+        sig = self.blur_sigmas
+        j = max(k for k in range(len(sig) - 1) if sig[k] >= sigma)  # sig[j] >= sigma > sig[j + 1]
+        w = (sig[j] - sigma) / (sig[j] - sig[j + 1])
+        return (1.0 - w) * self.blurred[j, idx, pix] + w * self.blurred[j + 1, idx, pix]
 
     def sample_pixels(self, R: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(image indices (R,), flat pixel indices (R,)): uniform over training images and pixels, with a
@@ -127,28 +181,72 @@ class NerfTrainer:
                     K: torch.Tensor, perturb: bool, alpha: float) -> dict[str, torch.Tensor]:
         """Render pixels uv (R, 2) of images idx (R,) at poses (R, 4, 4) with intrinsics (R, 3, 3)."""
         sp = self.space
-        origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
         S = int(self.cfg["n_samples"])
-        if sp.kind == "box":
-            t_near, t_far, hit = intersect_box(origins, dirs, sp.bound)
-            t = stratified_t(t_near, t_far, S, perturb, self.gen)
-        else:
-            t_near = torch.full_like(origins[:, 0], sp.near)
-            t_far = torch.full_like(origins[:, 0], sp.far)
-            hit = torch.ones_like(t_near, dtype=torch.bool)
-            t = stratified_t(t_near, t_far, S, perturb, self.gen, inverse_depth=True)
-        points = origins[:, None] + t[..., None] * dirs[:, None]  # (R, S, 3)
-        if sp.kind == "box":
-            x = points / sp.bound
-        else:
-            p_ref = points @ sp.ref_from_world[:3, :3].T + sp.ref_from_world[:3, 3]
-            x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
-            if sp.ndc_extent != 1.0:
-                x = torch.cat([x[..., :2] / sp.ndc_extent, x[..., 2:]], -1)
-        sigma, rgb = self.field(x.reshape(-1, 3), alpha)
+        with record_function("nerf.sample"):
+            origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
+            if sp.kind == "box":
+                t_near, t_far, hit = intersect_box(origins, dirs, sp.bound)
+                t = stratified_t(t_near, t_far, S, perturb, self.gen)
+            else:
+                t_near = torch.full_like(origins[:, 0], sp.near)
+                # far = inf (NeRF's NDC: the frustum to infinity): the last interval is opaque, it holds what
+                # lies beyond the last sample
+                t_far = torch.full_like(origins[:, 0], min(sp.far, 1e10))
+                hit = torch.ones_like(t_near, dtype=torch.bool)
+                t = stratified_t(t_near, t_far, S, perturb, self.gen, inverse_depth=True)
+            points = origins[:, None] + t[..., None] * dirs[:, None]  # (R, S, 3)
+            if sp.kind == "box":
+                x = points / sp.bound
+            else:
+                p_ref = points @ sp.ref_from_world[:3, :3].T + sp.ref_from_world[:3, 3]
+                x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
+                if sp.ndc_extent != 1.0:
+                    x = torch.cat([x[..., :2] / sp.ndc_extent, x[..., 2:]], -1)
+            flat = x.reshape(-1, 3)
+            keep = None
+            if self.occupancy_active:
+                keep = self.occupancy.mask(flat) & hit[:, None].expand(t.shape).reshape(-1)
+        sigma, rgb = self._query_field(flat, alpha, keep)
+        if torch.is_grad_enabled():
+            self.samples_drawn += flat.shape[0]
+            self.samples_evaluated += flat.shape[0] if keep is None else int(keep.sum())
         sigma = sigma.view(t.shape) * hit[:, None]
-        deltas = sample_deltas(t, t_far, dirs.norm(dim=-1))
-        return composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
+        with record_function("nerf.composite"):
+            deltas = sample_deltas(t, t_far, dirs.norm(dim=-1))
+            return composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
+
+    def _query_field(self, x: torch.Tensor, alpha: float, keep: torch.Tensor | None):
+        """Field at x (P, 3): sigma (P,), rgb (P, 3); with keep (P,) bool only there (elsewhere sigma = rgb = 0)."""
+        if keep is None:
+            return self.field(x, alpha)
+        idx = keep.nonzero().squeeze(1)
+        sigma, rgb = x.new_zeros(x.shape[0]), x.new_zeros(x.shape[0], 3)
+        if len(idx) == 0:
+            return sigma, rgb
+        s, c = self.field(x.index_select(0, idx), alpha)
+        return sigma.index_copy(0, idx, s), rgb.index_copy(0, idx, c)
+
+    def _sample_spacing(self, x: torch.Tensor) -> torch.Tensor:
+        """World-space length (P,) of one sample interval at field coordinates x (P, 3): the step the sampler
+        takes there (box: the cube's width over n_samples; ndc: spacing in depth grows as z^2 in inverse depth)."""
+        S = int(self.cfg["n_samples"])
+        sp = self.space
+        if sp.kind == "box":
+            return torch.full_like(x[:, 0], 2.0 * sp.bound / S)
+        z = 2.0 * sp.near / (1.0 - x[:, 2]).clamp_min(1e-6)  # ndc depth d = 1 - 2 near / z
+        inv_far = 0.0 if math.isinf(sp.far) else 1.0 / sp.far
+        return z * z * (1.0 / sp.near - inv_far) / S
+
+    def _update_occupancy(self) -> None:
+        """Refresh the occupancy grid every `occupancy_every` steps from `occupancy_start` (fraction) on."""
+        if self.occupancy is None:
+            return
+        start = int(float(self.cfg["occupancy_start"]) * self.steps)
+        if self.it >= start and (not self.occupancy_active or (self.it - start) % int(self.cfg["occupancy_every"]) == 0):
+            with record_function("nerf.occupancy"):
+                alpha = self.alpha()
+                self.occupancy.refresh(lambda x: self.field(x, alpha)[0])
+            self.occupancy_active = True
 
     def _set_lr(self) -> None:
         p = self.it / max(self.steps, 1)
@@ -162,8 +260,10 @@ class NerfTrainer:
     def step(self) -> float:
         """One iteration on `n_rays` random pixels of random training images. Returns the MSE."""
         self._set_lr()
-        idx, pix = self.sample_pixels(int(self.cfg["n_rays"]))
-        target = self.images[idx, pix]
+        self._update_occupancy()
+        with record_function("nerf.sample"):
+            idx, pix = self.sample_pixels(int(self.cfg["n_rays"]))
+            target = self.targets(idx, pix)
         out = self.render_rays(self.uv[pix], idx, self.poses(idx), self.intrinsics(idx), True, self.alpha())
         loss = torch.mean((out["rgb"] - target) ** 2)
         total = loss
@@ -172,17 +272,18 @@ class NerfTrainer:
             # a Gaussian prior on the corrections (a trust region about the initial poses): along directions
             # the images barely constrain (forward-facing: rotation against translation) the small, biased
             # photometric gradients of an imperfect field would otherwise walk a good init away
-            xi = self.poses.xi * self.poses.free
-            total = loss + prior * xi.pow(2).sum(-1).mean()
+            total = loss + prior * self.poses.twists().pow(2).sum(-1).mean()
         self.opt_field.zero_grad(set_to_none=True)
         if self.opt_pose is not None:
             self.opt_pose.zero_grad(set_to_none=True)
-        total.backward()
-        self.opt_field.step()
-        # poses wait until the field holds a rough consensus (pose_warmup: fraction of the run); before
-        # that the gradients of an untrained field only push the cameras around at random
-        if self.opt_pose is not None and self.it >= float(self.cfg.get("pose_warmup", 0.0)) * self.steps:
-            self.opt_pose.step()
+        with record_function("nerf.backward"):
+            total.backward()
+        with record_function("nerf.optimiser"):
+            self.opt_field.step()
+            # poses wait until the field holds a rough consensus (pose_warmup: fraction of the run); before
+            # that the gradients of an untrained field only push the cameras around at random
+            if self.opt_pose is not None and self.it >= float(self.cfg.get("pose_warmup", 0.0)) * self.steps:
+                self.opt_pose.step()
         self.it += 1
         return float(loss.detach())
 
@@ -215,7 +316,8 @@ class NerfTrainer:
 
         world_from_cam_start: (M, 4, 4) starting poses of images `indices`. Returns refined (M, 4, 4).
         """
-        corr = PoseCorrections(world_from_cam_start, np.zeros(len(indices), bool)).to(self.device)
+        corr = PoseCorrections(world_from_cam_start, np.zeros(len(indices), bool),
+                               trans_scale=self.trans_scale).to(self.device)
         if steps <= 0:
             return world_from_cam_start
         opt = torch.optim.Adam([corr.xi], lr=float(self.cfg["lr_pose"]))
