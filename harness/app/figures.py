@@ -304,7 +304,9 @@ def bench_summary(results_json: Path, out: Path | None = None) -> Path:
         ax.set_xticklabels(datasets, rotation=20, ha="right")
         ax.grid(alpha=0.3, axis="y", which="both")
     axes[1].legend(loc="best", fontsize=8)
-    fig.suptitle(f"{results_json.parent.name}: × = no successful run")
+    missing = any(not any(r["status"] == "ok" and r["dataset"] == d and r["method"] == m for r in runs)
+                  for d in datasets for m in methods)
+    fig.suptitle(results_json.parent.name + (": × = no successful run" if missing else ""))
     return _save(fig, Path(out) if out is not None else results_json.parent / "summary.png")
 
 

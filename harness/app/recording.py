@@ -109,17 +109,23 @@ RAW_VIEW_SPREADS = 5.0
 POINT_RADIUS_MEDIANS = 3.0
 
 GT_COLOR = (150, 150, 150)
-_METHOD_PALETTE = [
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-    (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207),
-]  # fmt: skip
+# Method colours: one each for the registered methods, so that the methods of a bench never share one; the
+# families that meet in benches most (sfm, the baselines, the flow family) avoid the error colours (green to red).
+_METHOD_COLORS = {
+    "sfm": (31, 119, 180), "colmap": (255, 127, 14), "glomap": (140, 86, 75), "flow-essential": (148, 103, 189),
+    "transnet": (23, 190, 207), "barf": (227, 119, 194), "nerfmm": (188, 189, 34), "nerf": (44, 160, 44),
+}  # fmt: skip
+# Other names (methods outside the registry) get one of these by a stable hash of the name.
+_METHOD_PALETTE = [(31, 119, 180), (255, 127, 14), (148, 103, 189), (140, 86, 75), (227, 119, 194), (23, 190, 207)]
 
 _ENTITY_PART = re.compile(r"[^A-Za-z0-9_\-.]")
 
 
 def method_color(method: str) -> tuple[int, int, int]:
     """A fixed colour per method name (stable across processes, unlike hash())."""
-    return _METHOD_PALETTE[sum(method.encode()) % len(_METHOD_PALETTE)]
+    import zlib
+
+    return _METHOD_COLORS.get(method) or _METHOD_PALETTE[zlib.crc32(method.encode()) % len(_METHOD_PALETTE)]
 
 
 def entity_part(name: str) -> str:
