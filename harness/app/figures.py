@@ -31,8 +31,10 @@ GREY = "#8c8c8c"
 
 
 def _pyplot():
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:
+        raise HarnessError("figures need matplotlib (a dependency of pose-harness: pip install -e .)") from None
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 

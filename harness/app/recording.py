@@ -634,8 +634,9 @@ class Recorder:
         A run that logged no camera along `frame` (colmap, glomap, the NeRF family) gets its final estimate logged
         along `frame` in image order (at most MAX_FRAME_ROWS rows), so every run can be scrubbed along `frame`.
         The points go to the method's frame and, Sim(3)-aligned (align_sim3 over the registered images, the
-        alignment of ate_rel) and within a robust radius of the cameras, to the comparison; coloured by the
-        method, else from the images at their tracks (MethodResult.tracks), else in the method's colour."""
+        alignment of ate_rel) and within a robust radius of the cameras, to the comparison; in the colours the
+        method gave them (point_colors), else sampled from the images at their tracks (MethodResult.tracks), else
+        in the method's colour."""
         if self._stream is None:
             return
         rr = self._rr
