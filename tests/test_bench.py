@@ -60,7 +60,7 @@ class Shift(Method):
         poses[:, 1, 3] = np.arange(n) ** 2 * 0.1
         blas = [p["num_threads"] for p in threadpool_info()]
         stats = {"affinity": len(os.sched_getaffinity(0)), "omp_env": int(os.environ.get("OMP_NUM_THREADS", 0)),
-                 "max_pool_threads": max(blas) if blas else 0}
+                 "max_pool_threads": max(blas) if blas else 0, "cuda_visible": os.environ.get("CUDA_VISIBLE_DEVICES")}
         return MethodResult(poses, np.ones(n, bool), stats=stats)
 
 
@@ -254,6 +254,25 @@ def test_jobs_2_runs_in_two_workers_each_held_to_its_cores(shift, tmp_path):
     assert metric_columns(table) == metric_columns(sequential)
     header = table.splitlines()[0]
     assert header.rstrip(" |").endswith("at once")
+
+
+def test_runs_that_declare_a_gpu_take_turns_on_it(shift, toy_registered, tmp_path, monkeypatch):
+    """One GPU, two workers: the runs that hold it never overlap; the CPU runs go beside them. (No GPU is used:
+    the device stays cpu, the backend is told there is one, and `shift` counts as a torch method.)"""
+    from harness.app.backends import common
+
+    monkeypatch.setattr(common, "GPU_METHODS", frozenset({"shift"}))
+    monkeypatch.setenv("HARNESS_EXTRA_METHODS", "shift=tests.test_bench:Shift,toy=tests.toy_methods:Toy")
+    backend = get_backend("local", jobs=2)
+    monkeypatch.setattr(backend, "gpus_available", lambda device: 1)
+    results, _, _ = bench.bench(["shift", "shift[far]", "toy"], ["synthetic-forward"], [0, 1], backend=backend,
+                                overrides=dict(TINY), out_dir=tmp_path, device="cpu")
+    assert [r["status"] for r in results] == ["ok"] * 6
+    gpu_runs = [r for r in results if r["method"] == "shift"]
+    assert all(r["bench"]["gpus"] == 1 and r["stats"]["cuda_visible"] == "0" for r in gpu_runs)
+    assert all(r["bench"]["gpus"] == 0 for r in results if r["method"] == "toy")
+    spans = sorted((r["bench"]["started_unix"], r["bench"]["ended_unix"]) for r in gpu_runs)
+    assert all(end <= next_start for (_, end), (next_start, _) in zip(spans, spans[1:]))
 
 
 def test_a_worker_that_dies_fails_only_its_run_after_retries(shift, tmp_path):

@@ -24,6 +24,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -217,6 +218,31 @@ def local_table(tmp_path_factory):
     return table, wall
 
 
+@contextmanager
+def _killer(cluster: LoopbackCluster, sid: int):
+    """Kill node `sid` as soon as one of its workers runs a bench run, while the block runs; yields the list of
+    the busy workers found (empty if none was)."""
+    killed: list[list[int]] = []
+    done = threading.Event()
+
+    def watch():
+        while not done.is_set():
+            busy = cluster.busy_pids(sid)
+            if busy:
+                killed.append(busy)
+                cluster.kill_node(sid)
+                return
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    try:
+        yield killed
+    finally:
+        done.set()
+        thread.join(timeout=30)
+
+
 @pytest.mark.slow
 def test_the_ray_bench_gives_the_local_table_with_its_files_on_the_driver(cluster, driver, local_table, tmp_path):
     table_local, wall_local = local_table
@@ -244,22 +270,8 @@ def test_the_ray_bench_gives_the_local_table_with_its_files_on_the_driver(cluste
 def test_a_node_killed_mid_bench_gives_the_same_table(cluster, driver, local_table, tmp_path):
     table_local, _ = local_table
     second = cluster.nodes[1] if len(cluster.nodes) > 1 else cluster.add_node()
-    killed = []
-
-    def kill_second_node_mid_run():
-        deadline = time.time() + 120
-        while time.time() < deadline and not cluster.busy_pids(second):
-            time.sleep(0.05)
-        if cluster.busy_pids(second):
-            killed.append(cluster.busy_pids(second))
-            cluster.kill_node(second)
-
-    killer = threading.Thread(target=kill_second_node_mid_run, daemon=True)
-    killer.start()
-    try:
+    with _killer(cluster, second) as killed:
         results, table, _ = _bench(tmp_path, "ray-kill", _ray(cluster, retries=2))
-    finally:
-        killer.join(timeout=130)
     assert killed, "no run was in progress on the second node"
     assert [r["status"] for r in results] == ["ok"] * 4, [r.get("error") for r in results]
     assert metric_columns(table) == metric_columns(table_local)
@@ -270,22 +282,12 @@ def test_a_node_killed_mid_bench_gives_the_same_table(cluster, driver, local_tab
 def test_a_lost_run_after_its_retries_is_a_failed_row(cluster, driver, tmp_path):
     """With no retries, the run in progress on a killed node fails; the bench still has one row per run."""
     second = cluster.nodes[1] if len(cluster.nodes) > 1 else cluster.add_node()
-
-    def kill_when_busy():
-        deadline = time.time() + 120
-        while time.time() < deadline and not cluster.busy_pids(second):
-            time.sleep(0.05)
-        cluster.kill_node(second)
-
-    killer = threading.Thread(target=kill_when_busy, daemon=True)
-    killer.start()
     from harness.app import bench
 
-    try:
+    with _killer(cluster, second) as killed:
         results, table, _ = bench.bench(["nap"], DATASETS, [0, 1], overrides=dict(TINY), out_dir=tmp_path,
                                         device="cpu", backend=_ray(cluster, retries=0))
-    finally:
-        killer.join(timeout=130)
+    assert killed, "no run was in progress on the second node"
     statuses = [r["status"] for r in results]
     assert len(results) == 4 and statuses.count("failed") >= 1 and statuses.count("ok") >= 1
     lost = [r for r in results if r["status"] == "failed"]

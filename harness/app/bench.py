@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 from harness.app import registry, runner
-from harness.app.backends.common import GPU_METHODS, PlannedRun
+from harness.app.backends.common import PlannedRun, uses_gpu
 from harness.app.tables import markdown_table
 from harness.core.atomic import atomic_write_bytes, atomic_write_json
 from harness.core.errors import HarnessError, suggest
@@ -193,7 +193,7 @@ def plan(variants: list[Variant], datasets: list[str], seeds: list[int], *, over
                 # run files keyed by the run key: two datasets with the same folder name never share files
                 req.run_id = f"s{seed}-{prepared.run_key[:10]}"
                 runs.append(PlannedRun(req, prepared.run_key, label, variant.label, cpus,
-                                       1 if gpu and variant.method in GPU_METHODS else 0))
+                                       1 if gpu and uses_gpu(variant.method) else 0))
     return runs
 
 

@@ -10,6 +10,7 @@ and its JSON, so `harness compare` on the bench folder rebuilds the same table, 
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import sys
 import time
@@ -24,6 +25,11 @@ from harness.core.errors import HarnessError
 # The torch methods: the ones that hold a GPU when the device is CUDA (the others run on the CPU whatever --device
 # says). A flag on the method class would say this where the method is written; the Method contract has none yet.
 GPU_METHODS = frozenset({"barf", "nerfmm", "nerf", "transnet"})
+
+def uses_gpu(method: str) -> bool:
+    """Whether runs of `method` hold a GPU when the device is CUDA."""
+    return method in GPU_METHODS
+
 
 # Read by OpenMP (torch, OpenCV's and numpy's BLAS builds), OpenBLAS, MKL and OpenCV when they start their thread
 # pools: libraries first loaded inside a run start with the run's share.
@@ -69,8 +75,6 @@ def failed_row(run: PlannedRun, error: str, status: str = "failed") -> dict:
 def remove_partial_files(run: PlannedRun, bench_dir: Path) -> None:
     """Remove what a run whose process died left in the bench folder (an open .rrd, an .npz before its JSON), so
     no recording stays without its JSON; a retry writes them anew."""
-    import shutil
-
     stem = Path(bench_dir) / run.rel_dir / run.req.run_id
     for ext in ("json", "npz", "rrd"):
         stem.with_name(f"{stem.name}.{ext}").unlink(missing_ok=True)

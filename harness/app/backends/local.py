@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Callable
 
 from harness.app import runner
-from harness.app.backends.common import PlannedRun, cpu_count, execute_run, failed_row, remove_partial_files
+from harness.app.backends.common import (PlannedRun, cpu_count, execute_run, failed_row, remove_partial_files,
+                                         uses_gpu)
 
 
 def _worker_main(conn, cores: list[int], gpu: int | None) -> None:
@@ -106,8 +107,11 @@ class LocalBackend:
         return int(torch.cuda.device_count())
 
     def plan(self, plan_fn: Callable[..., list[PlannedRun]], **kwargs) -> list[PlannedRun]:
-        """The bench's plan, checked here (datasets resolve under this machine's data root)."""
-        return plan_fn(cpus=self.cpus_per_run(), gpu=self.gpus_available(kwargs["device"]) > 0, **kwargs)
+        """The bench's plan, checked here (datasets resolve under this machine's data root). The device is
+        resolved (torch imported) only when a torch method is in the plan."""
+        wants_gpu = any(uses_gpu(v.method) for v in kwargs["variants"])
+        gpu = wants_gpu and self.gpus_available(kwargs["device"]) > 0
+        return plan_fn(cpus=self.cpus_per_run(), gpu=gpu, **kwargs)
 
     def run(self, runs: list[PlannedRun], bench_dir: Path, on_result: Callable[[PlannedRun, dict], None]) -> None:
         """Run `runs` (their files go to their request's out_dir, the bench folder); `on_result(run, result)` as

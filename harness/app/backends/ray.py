@@ -26,7 +26,7 @@ from typing import Callable
 import ray
 
 from harness.app import runner
-from harness.app.backends.common import PlannedRun, execute_run, failed_row
+from harness.app.backends.common import PlannedRun, execute_run, failed_row, uses_gpu
 from harness.core.atomic import atomic_write_bytes, atomic_write_json
 from harness.core.errors import HarnessError
 
@@ -138,7 +138,8 @@ class RayBackend:
     def plan(self, plan_fn: Callable[..., list[PlannedRun]], **kwargs) -> list[PlannedRun]:
         """The plan, checked on a node (HarnessError as there); the runs' out_dir set back to the driver's."""
         bench_dir = kwargs["out_dir"]
-        kwargs = {**kwargs, "cpus": self.cpus, "gpu": self.gpus_available(kwargs["device"]) > 0}
+        wants_gpu = any(uses_gpu(v.method) for v in kwargs["variants"])
+        kwargs = {**kwargs, "cpus": self.cpus, "gpu": wants_gpu and self.gpus_available(kwargs["device"]) > 0}
         status, value = ray.get(_plan_on_node.remote(plan_fn, kwargs))
         if status == "error":
             raise HarnessError(value)
