@@ -121,6 +121,14 @@ def test_bench_folder(viewer, runs_dir, tmp_path):
     full = _image(png)
     h, w = full.shape[:2]
     assert _drawn_fraction(full[int(0.05 * h):int(0.7 * h), : int(0.55 * w)]) > 0.002
+    # `harness view BENCH` opens the same: one recording per dataset, under an id of its own, with the bench layout
+    from rerun.chunk import RrdReader
+
+    (view,) = snap.bench_views(folder, tmp_path / "view")
+    reader = RrdReader(str(view))
+    assert reader.recordings()[0].recording_id == f"{folder.name}-synthetic-forward" and len(reader.blueprints()) == 1
+    rows = read_rrd_rows(view)
+    assert "world/sfm/aligned/cameras" in rows and "world/flow-essential/aligned/cameras" in rows
 
 
 def test_bad_time_and_view_are_refused(viewer, runs_dir, tmp_path):

@@ -206,9 +206,9 @@ def take_snapshot(files: list[Path], out: Path, *, view: str | None = None, time
     return out
 
 
-def with_layout(files: list[Path], blueprint: Any, out: Path) -> Path:
+def with_layout(files: list[Path], blueprint: Any, out: Path, recording_id: str | None = None) -> Path:
     """One .rrd with the recording data of `files` (their own blueprints left out) and `blueprint` as its active
-    and default layout.
+    and default layout, under `recording_id` (default: the first file's).
 
     A separate .rbl does not do: the viewer files the recordings it opens under an application id of its own, and
     a blueprint file beside them stays another application's."""
@@ -220,8 +220,9 @@ def with_layout(files: list[Path], blueprint: Any, out: Path) -> Path:
     from harness.app.recording import APPLICATION_ID
 
     readers = [RrdReader(str(f)) for f in files]
-    recording_id = readers[0].recordings()[0].recording_id
+    recording_id = recording_id or readers[0].recordings()[0].recording_id
     stream = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=recording_id)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     stream.save(out)
     try:
         with warnings.catch_warnings():
@@ -302,6 +303,21 @@ def bench_blueprint(runs: list[dict]) -> Any:
     return comparison_blueprint(methods, reference=reference, eye=eye, raw_eyes=raw_eyes, views=views,
                                 views3d={k: v for k, v in views3d.items() if v}, documents=True, timeline=timeline,
                                 metrics=timeline in metric_timelines, overlay=True)
+
+
+def bench_views(folder: Path, out_dir: Path) -> list[Path]:
+    """One .rrd per dataset of a bench in `out_dir`: its runs overlaid with bench_blueprint, each dataset under a
+    recording id of its own (the bench's runs share one, so the viewer would pile every dataset's reference into one
+    view)."""
+    from harness.app.runner import safe_name
+
+    written = []
+    for dataset, runs in bench_runs(folder).items():
+        files = [Path(r["recording"]) for r in runs]
+        out = Path(out_dir) / f"{safe_name(dataset)}.rrd"
+        rid = f"{Path(folder).name}-{safe_name(dataset)}"
+        written.append(with_layout(files, bench_blueprint(runs), out, recording_id=rid))
+    return written
 
 
 def _natural(text: str) -> list:

@@ -1,5 +1,6 @@
 """`harness view RUN`: open a run's recording (a .rrd, its .json, or a folder such as a bench) in the Rerun viewer;
 `harness view --web RUN`: serve it to a browser instead (a machine without a display, e.g. a remote GPU box).
+A bench folder opens as one recording per dataset, its methods overlaid (harness.app.commands.snapshot.bench_views).
 
 --web runs the `rerun` binary of the venv as `rerun FILES --serve-web --web-viewer-port P --port G --bind ADDRESS`:
 an HTTP server with Rerun's web viewer on port P and a gRPC server streaming the recording on port G. It prints the
@@ -120,7 +121,15 @@ def _interrupt(signum, frame) -> None:
 @user_errors
 def view(run_path, web, web_port, grpc_port, bind) -> None:
     """Open a run's recording (a .rrd, its .json, or a folder such as a bench) in the Rerun viewer."""
-    files = find_recordings(Path(run_path))
+    from harness.app.commands.snapshot import bench_views, is_bench
+
+    target = Path(run_path)
+    if target.is_dir() and is_bench(target):
+        # one recording per dataset, its methods overlaid in a layout for all of them (a temporary copy: the bench
+        # folder is left as it is)
+        files = bench_views(target, Path(tempfile.mkdtemp(prefix="pose-harness-view-")))
+    else:
+        files = find_recordings(target)
     if not web:
         subprocess.Popen([rerun_executable(), *map(str, files)])
         return
