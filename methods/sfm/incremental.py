@@ -120,6 +120,7 @@ class IncrementalMapper:
         self.r = Reconstruction(np.full((n, 4, 4), np.nan), np.zeros(n, bool), np.full((t.n_tracks, 3), np.nan),
                                 np.ones(len(t.obs_track), bool))
         self.n_ba = 0
+        self.n_local_ba = 0
         self.ba_step = 0
 
     # -- helpers -------------------------------------------------------------------------------------
@@ -215,19 +216,34 @@ class IncrementalMapper:
         self.r.points[drop] = np.nan
         return int(bad.sum())
 
-    def bundle(self, max_nfev: int, ftol: float = 1e-6) -> None:
+    def bundle(self, max_nfev: int, ftol: float = 1e-6, free_views: np.ndarray | None = None) -> None:
+        """Bundle adjustment of the model (`free_views` None: global) or of a part of it: the poses of
+        `free_views` and every point they see, over all observations of those points; the other views that see
+        them are held fixed (they and the first view fix the gauge). Counted in n_ba / n_local_ba."""
         t = self.tracks
         has_pt = np.isfinite(self.r.points[:, 0])
-        sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
+        usable = self._usable_obs() & has_pt[t.obs_track]
+        if free_views is not None:
+            is_free = np.zeros(len(self.r.registered), bool)
+            is_free[free_views] = True
+            seen = np.zeros(t.n_tracks, bool)
+            seen[t.obs_track[usable & is_free[t.obs_image]]] = True
+            usable &= seen[t.obs_track]
+        sel = np.flatnonzero(usable)
         if len(sel) == 0:
             return
-        cams = np.flatnonzero(self.r.registered)
+        cams = np.unique(t.obs_image[sel]) if free_views is not None else np.flatnonzero(self.r.registered)
         cam_pos = -np.ones(len(self.r.registered), int)
         cam_pos[cams] = np.arange(len(cams))
-        pts = np.flatnonzero(has_pt)
+        pts = np.unique(t.obs_track[sel])
         pt_pos = -np.ones(t.n_tracks, int)
         pt_pos[pts] = np.arange(len(pts))
-        fixed = [int(cam_pos[self.r.order[0]])]
+        fixed = {int(cam_pos[self.r.order[0]])} if cam_pos[self.r.order[0]] >= 0 else set()
+        if free_views is not None:
+            fixed |= {int(cam_pos[c]) for c in cams if not is_free[c]}
+        if len(fixed) == 0:
+            fixed = {0}
+        fixed = sorted(fixed)
         args = (self.r.cam_from_world[cams], self.r.points[pts], cam_pos[t.obs_image[sel]], pt_pos[t.obs_track[sel]],
                 self.obs_uv[sel], self.K[cams])
         if self.cfg["ba_solver"] in ("schur", "colmap"):
@@ -239,6 +255,9 @@ class IncrementalMapper:
                                 max_nfev=max_nfev, ftol=ftol, use_analytic=self.cfg["ba_jacobian"] == "analytic")
         self.r.cam_from_world[cams] = res.cam_from_world
         self.r.points[pts] = res.points
+        if free_views is not None:
+            self.n_local_ba += 1
+            return
         self.n_ba += 1
         self.r.ba_costs.append((res.initial_cost, res.final_cost))
         self.rec.set_step(self.ba_step)
@@ -246,6 +265,18 @@ class IncrementalMapper:
         self.rec.log_scalar("ba_cost", res.final_cost)
         self.rec.log_scalar("ba_rmse_px", res.final_rmse_px)
         self.ba_step += 1
+
+    def local_views(self, img: int) -> np.ndarray:
+        """`img` and the `ba_local_size` registered views sharing most triangulated points with it."""
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        usable = self._usable_obs() & has_pt[t.obs_track]
+        mine = np.zeros(t.n_tracks, bool)
+        mine[t.obs_track[usable & (t.obs_image == img)]] = True
+        shared = np.bincount(t.obs_image[usable & mine[t.obs_track]], minlength=len(self.r.registered))
+        shared[img] = 0
+        nearest = np.argsort(-shared, kind="stable")[: int(self.cfg["ba_local_size"])]
+        return np.concatenate([[img], nearest[shared[nearest] > 0]]).astype(int)
 
     def mean_reprojection_error(self) -> float:
         t = self.tracks
@@ -523,6 +554,11 @@ class IncrementalMapper:
                 self._global_refine(self.cfg["ba_max_nfev"], rounds=1)
                 last_ba = n_reg
             else:
+                # between global passes: the new view with its neighbours (COLMAP's local BA), so the poses the
+                # next registrations rest on do not drift while the model grows by ba_growth
+                if self.cfg["ba_local_size"] > 0:
+                    self.bundle(self.cfg["ba_local_max_nfev"], float(self.cfg["ba_ftol"]), self.local_views(img))
+                    self.triangulate(self._tracks_of(img))
                 self.filter_points()
             self._log_progress()
         self._global_refine(self.cfg["final_ba_max_nfev"], rounds=3, ftol=1e-6)

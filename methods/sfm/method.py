@@ -11,6 +11,18 @@ Presets:
 Options are SfMOptions; presets override some of them. The method reads no reference data (reference_needs is
 empty); the given matches, where a dataset has them, come from Inputs.matches.
 
+Beyond the seeds:
+- Pairs to match: every pair up to `pairs_exhaustive_max` views, else a sequential window with quadratic overlap
+  plus thumbnail retrieval (methods/sfm/pairs.py), the same list the COLMAP baselines match.
+- Seeds: OpenCV's RANSAC / USAC estimators ignore cv2.setRNGSeed; they see the matches in an order drawn from
+  (seed, pair) (features.seeded_order), so `--seed` changes every robust step (same seed, same numbers).
+- `ba_solver`: schur (own LM), scipy (least_squares) or colmap (pycolmap's bundle adjuster on the same problem,
+  the comparator); each reaches a known answer (tests/test_sfm_estimators.py).
+- No silent failure: without an acceptable initial pair the run fails with one line naming every pair tried and
+  why it was refused; views left out are listed with their reasons in stats["unregistered"].
+- Local BA (`ba_local_size` > 0): between global passes, the new view and its neighbours; off by default (on
+  the synthetic scenes up to 50 views it cost 1.7x the mapping time and changed no ATE).
+
 Where the seeds are vague or wrong (estimator-level notes sit in epipolar.py, triangulation.py, pnp.py,
 bundle.py):
 - Both run bundle adjustment once, after all views are registered (001: "once all five camera poses ...").
@@ -22,7 +34,9 @@ bundle.py):
   that see it), which is what the sparse Jacobian / Schur complement exploit.
 - Neither seed says how the initial pair or the next view is chosen (the course data are ordered 1..N):
   here the initial pair maximises points x min(1, median triangulation angle / target) among the pairs
-  with most inliers, and the next view is the one with the most 2D-3D matches.
+  with most inliers and those with most inliers a homography does not explain (long sequences: the pairs
+  with most inliers are near neighbours without parallax), and the next view is the one with the most 2D-3D
+  matches.
 - Neither says how pairwise matches become multi-view tracks: the given matches are linked by identical
   pixel positions (features.py), SIFT matches by keypoint id, through connected components.
 """
@@ -90,6 +104,9 @@ class SfMOptions(PairSelectionOptions):
     ba_growth: float = option(1.3, "global BA when the registered count grew by this factor since the last one",
                               minimum=1.0)
     ba_every_until: int = option(4, "... and after every registration up to this many views", minimum=0)
+    ba_local_size: int = option(0, "between global BAs: local BA of each new view with this many views sharing "
+                                "most points with it (0: none)", minimum=0)
+    ba_local_max_nfev: int = option(10, "iterations of a local BA", minimum=1)
     ba_max_nfev: int = option(20, "iterations of an intermediate BA", minimum=1)
     ba_ftol: float = option(1e-4, "relative cost decrease that ends an intermediate BA (the final one uses 1e-6)",
                             minimum=0.0)
@@ -162,6 +179,7 @@ class SfM(Method):
             "n_matched_pairs": int(len(corr.pairs)),
             "n_verified_pairs": int(n_good),
             "n_ba": int(mapper.n_ba),
+            "n_local_ba": int(mapper.n_local_ba),
             "n_tracks": int(mapper.tracks.n_tracks),
         }
         if "init_pair" in r.stats:
