@@ -280,3 +280,12 @@ def test_sfm_unknown_string_option_is_refused_before_running(key, value):
 @pytest.mark.parametrize("preset", list(SfM.presets))
 def test_sfm_reads_no_reference(preset):
     assert SfM.reference_needs(SfM.resolve(preset)) == frozenset()
+
+
+def test_sfm_local_bundle_adjustment_keeps_the_answer():
+    """ba_local_size > 0: local BAs run between the global passes (counted), and the noise-free answer stays exact."""
+    scene = _matches_scene(n_views=8)
+    res = run_on_scene(SfM.create("default", ba_local_size=3, ba_every_until=2, ba_growth=2.0), scene)
+    assert res.registered.all() and res.stats["n_local_ba"] > 0
+    m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
+    assert m["ate_rel"] < 1e-6 and m["rot_err_deg"] < 1e-5
