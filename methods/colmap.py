@@ -223,7 +223,8 @@ class _ColmapBase(Method):
         if not models:
             rec.log_text(f"{self.name}: no reconstruction", level="WARN")
             result = MethodResult.empty(n)
-            result.stats = {"n_models": 0, "n_points": 0, "n_matched_pairs": len(pairs), "n_verified_pairs": int(n_pairs),
+            result.stats = {"n_models": 0, "n_points": 0, "n_matched_pairs": len(pairs),
+                            "n_verified_pairs": int(n_pairs),
                             "failure": "no reconstruction"}
             result.time_s = dict(timer.times)
             return result
@@ -270,8 +271,8 @@ class _ColmapBase(Method):
         the harness pixel convention (COLMAP's keypoints shifted by -0.5)."""
         image_index = {image_id: index_of[image.name] for image_id, image in recon.images.items()
                        if image.name in index_of}
-        keypoints = {image_id: np.array([p.xy for p in recon.images[image_id].points2D], dtype=np.float64).reshape(-1, 2)
-                     for image_id in image_index}
+        keypoints = {image_id: np.array([p.xy for p in recon.images[image_id].points2D],
+                                        dtype=np.float64).reshape(-1, 2) for image_id in image_index}
         rows = []
         for k, point in enumerate(pts):
             for element in point.track.elements:

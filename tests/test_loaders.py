@@ -546,7 +546,8 @@ def _same_matches(a, b) -> None:
     ("MATLAB several lines", "K = [20, 0, 7.5;\n     0, 20, 5.5;\n     0, 0, 1];\n"),
     ("MATLAB rows by line ends", "K = [ 20 0 7.5\n 0 20 5.5\n 0 0 1 ]\n"),
     ("nested brackets", "[[20, 0, 7.5], [0, 20, 5.5], [0, 0, 1]]\n"),
-    ("plain, comments and trailing image list", "% intrinsics\n20 0 7.5  # fx 0 cx\n0 20 5.5\n0 0 1\n1.png\n2.png\n3.png\n"),
+    ("plain, comments and trailing image list",
+     "% intrinsics\n20 0 7.5  # fx 0 cx\n0 20 5.5\n0 0 1\n1.png\n2.png\n3.png\n"),
     ("MATLAB, comments and trailing image list", "% course data\nK = [20 0 7.5; 0 20 5.5; 0 0 1]; % pixels\n"
                                                  "images: 1.png 2.png 3.png\n"),
     ("labelled plain rows", "K: 20 0 7.5\n0 20 5.5\n0 0 1\n"),
