@@ -381,7 +381,7 @@ def test_comparison_of_a_run_that_logged_no_frame(tmp_path):
     """colmap, glomap and the NeRF family log no camera along `frame`: log_comparison logs the final estimate along
     it in image order, raw and aligned; the aligned centres land on the reference; far points are left out of the
     comparison; points without colours take them from the images at their tracks."""
-    from harness.app.recording import frustum_strips
+    from harness.app.recording import ALIGNED_FRUSTUM_SCALE, frustum_strips
 
     scene = fake_scene(n=6)
     registered = np.array([True, True, False, True, True, True])
@@ -402,7 +402,7 @@ def test_comparison_of_a_run_that_logged_no_frame(tmp_path):
     assert strips.shape == (5, 13, 3)
     np.testing.assert_allclose(strips[:, 1], scene.world_from_cam[registered, :3, 3], atol=1e-4)  # the apexes
     expected = frustum_strips(scene.world_from_cam[registered], scene.K[registered], [(64, 48)] * 5,
-                              rec._gt_plane_distance)
+                              ALIGNED_FRUSTUM_SCALE * rec._gt_plane_distance)
     np.testing.assert_allclose(strips, expected, atol=1e-4)
     aligned_points = np.asarray(_last_column(path, "world/colmap/aligned/points", "Points3D:positions"))
     assert len(aligned_points) == 10  # the outlier is not in the comparison...

@@ -97,6 +97,8 @@ JPEG_QUALITY = 85
 MAX_VIEWS_PER_TAB = 24
 # Frustum depth as a fraction of the RMS spread of the camera centres: visible, not overlapping.
 FRUSTUM_FRACTION = 0.15
+# The aligned estimate's frusta are this much deeper than the reference's (an exact estimate hides no camera).
+ALIGNED_FRUSTUM_SCALE = 1.25
 # A final estimate logged along `frame` after the fact (methods that logged none) takes at most this many rows.
 MAX_FRAME_ROWS = 20
 # Capture order means something for these Provenance.format values (see the module docstring).
@@ -591,7 +593,8 @@ class Recorder:
         from harness.core.geometry import apply_sim3_to_poses
 
         aligned = apply_sim3_to_poses(np.where(np.isfinite(poses), poses, 0.0), *sim3)
-        self._log_frusta(base, aligned, Ks, wh, both, self._gt_plane_distance or depth)
+        # a little deeper than the reference's: where the estimate is right, both frusta stay visible, nested
+        self._log_frusta(base, aligned, Ks, wh, both, ALIGNED_FRUSTUM_SCALE * (self._gt_plane_distance or depth))
         if both.any():
             ref_c, est_c = self._reference[both, :3, 3], aligned[both, :3, 3]
             rel = np.linalg.norm(est_c - ref_c, axis=1) / max(self._gt_spread, 1e-12)
