@@ -132,6 +132,24 @@ def test_se3_exp_matches_geometry_and_has_finite_gradient_at_zero():
     assert torch.isfinite(z.grad).all() and z.grad.abs().sum() > 0
 
 
+def test_se3_exp_agrees_with_kornia_values_and_gradients():
+    # kornia's Se3.exp is an independent implementation (quaternions) with the same [rho, omega] order
+    from kornia.geometry.liegroup import Se3
+
+    rng = np.random.default_rng(4)
+    xi = torch.tensor(rng.normal(size=(6, 6)) * 0.3, dtype=torch.float64)
+    xi[0] = 0.0  # the corrections start here
+    weights = torch.tensor(rng.normal(size=(6, 3, 4)), dtype=torch.float64)
+    grads = []
+    for exp in (se3_exp, lambda v: Se3.exp(v).matrix()):
+        x = xi.clone().requires_grad_(True)
+        T = exp(x)
+        (T[:, :3, :] * weights).sum().backward()
+        grads.append((T.detach(), x.grad))
+    assert torch.allclose(grads[0][0], grads[1][0], atol=1e-12)
+    assert torch.allclose(grads[0][1], grads[1][1], atol=1e-9)
+
+
 def test_noise_protocol_is_right_multiplied():
     poses = orbit_poses(50)
     noisy = perturb_poses(poses, 0.15, np.random.default_rng(0))
@@ -575,3 +593,45 @@ def test_blurred_targets_fall_to_the_images():
     assert torch.equal(tr.targets(idx, pix), sharp)  # from blur_end on: the images themselves
     # blurring lowers the contrast of random pixels
     assert tr.blurred[0].std() < 0.5 * tr.images.std()
+
+
+def _rotation_scene(n: int = 6, size: int = 24, max_deg: float = 6.0, seed: int = 0) -> Scene:
+    """Cameras at one centre, turned by up to max_deg about x and y (less about z), seeing a colour pattern at
+    infinity: a capture that identity (every camera at the first) starts from with rotation errors only."""
+    from harness.core.geometry import so3_exp
+
+    rng = np.random.default_rng(seed)
+    f = float(size)
+    K = intrinsics_matrix(f, f, (size - 1) / 2, (size - 1) / 2)
+    poses = np.repeat(np.eye(4)[None], n, 0)
+    for i in range(1, n):
+        poses[i, :3, :3] = so3_exp(np.radians(rng.uniform(-max_deg, max_deg, 3)) * np.array([1.0, 1.0, 0.3]))
+    uv = pixel_grid(size, size).double().numpy()
+    d_cam = np.column_stack([(uv[:, 0] - K[0, 2]) / f, (uv[:, 1] - K[1, 2]) / f, np.ones(len(uv))])
+    images = []
+    for T in poses:
+        d = d_cam @ T[:3, :3].T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        col = 0.5 + 0.4 * np.stack([np.sin(7 * d[:, 0] + 2 * d[:, 1]), np.cos(6 * d[:, 1]),
+                                    np.sin(5 * (d[:, 0] - d[:, 1]))], -1)
+        images.append((col.reshape(size, size, 3) * 255).astype(np.uint8))
+    return Scene(name="tiny-pan", image_names=[str(i) for i in range(n)], images=images, K=np.repeat(K[None], n, 0),
+                 world_from_cam=poses, provenance=Provenance("generated", "", "exact"))
+
+
+def test_identity_start_in_ndc_lowers_the_rotation_error():
+    # init=identity, space=ndc: near = 1, far = infinity (no bounds given, none read); the cameras' rotations
+    # relative to the first (the frame identity means) come down from the identity start. Seed 0, 100 steps: 5.5
+    # -> 1.9 deg mean; the test asks for below 0.6 x the start
+    from harness.core.metrics import rotation_angle_between
+
+    scene = _rotation_scene()
+    method = Barf.create("default", **{**REDUCED, "max_size": 0, "steps": 100, "n_rays": 256, "n_samples": 8,
+                                       "grid_resolutions": [8, 16, 32], "lr_pose": 5e-3, "lr_pose_end": 1e-3},
+                         space="ndc", init="identity")
+    result = run_on_scene(method, scene)
+    assert result.stats["ndc_bounds_source"] == "unbounded" and result.stats["ndc_far"] is None
+    ref = scene.world_from_cam[:, :3, :3]
+    start = np.degrees(rotation_angle_between(np.repeat(np.eye(3)[None], len(ref), 0), ref))
+    end = np.degrees(rotation_angle_between(result.world_from_cam[:, :3, :3], ref))
+    assert end[0] == 0.0 and end.mean() < 0.6 * start.mean()

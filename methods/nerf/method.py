@@ -477,14 +477,18 @@ _MEDIUM = dict(n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
-# 200 px (at 100 px a pixel on fern is ~0.7 deg; 400 px was no better in 1500 steps), 32 samples and smooth grid
-# gradients: on synthetic-forward from sfm they lifted psnr_train at the end of the warm-up from 27.3 to 31.6 dB,
-# and the rotation error after the release went 0.13 -> 0.12 deg instead of 0.13 -> 0.62.
-_REFINE = dict(max_size=200, grid_resolutions=[32, 64, 128, 256], n_samples=32, smooth_grad=True, steps=2000,
+# At the resolution the init was estimated at (max_size=0: the images as loaded, which is what sfm matched: at
+# 200 px one pixel was 2.5 of sfm's, so the photometric loss could not see sfm's sub-pixel errors), with planes
+# up to 512 for that resolution; 32 samples and smooth grid gradients (on synthetic-forward from sfm at 200 px
+# they lifted psnr_train at the end of the warm-up from 27.3 to 31.6 dB, and the rotation error after the release
+# went 0.13 -> 0.12 deg instead of 0.13 -> 0.62).
+_REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_samples=32, smooth_grad=True, steps=2000,
                pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5, pose_prior=10.0)
-# refine_rough: a rough init (degrees off, e.g. transnet's chain): the refine field, a 10x larger pose lr, no prior,
-# a short warm-up and coarse-to-fine over the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).
-_REFINE_ROUGH = dict(_REFINE, lr_pose=1e-2, lr_pose_end=1e-4, pose_prior=0.0, pose_warmup=0.1, c2f_end=0.6)
+# refine_rough: a rough init (degrees off, e.g. transnet's chain): 200 px, planes 32..256, a 10x larger pose lr,
+# translation steps as large as rotation steps (near = 1 units), no prior, a short warm-up and coarse-to-fine over
+# the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).
+_REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256], lr_pose=1e-2, lr_pose_end=1e-4,
+                     pose_prior=0.0, pose_warmup=0.1, c2f_end=0.6, pose_trans_scale=1.0)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5, c2f_start=0.1,
               c2f_end=0.5, edge_fraction=0.0, num_threads=0,
