@@ -308,9 +308,10 @@ def view_eye(world_from_cam: np.ndarray, distance_spreads: float = 3.5) -> dict 
     if facing > 0.5:  # forward-facing: behind, above and beside the cameras, looking a little past them
         direction = -0.7 * forward + 0.55 * up + 0.45 * side
         target = centre + forward * spread
-    else:  # a ring or an orbit: from above at ~50 degrees
+    else:  # a ring or an orbit: from above at ~50 degrees, closer (the cameras spread across the whole view)
         direction = -0.6 * forward + 0.8 * up
         target = centre
+        distance *= 0.8
     direction /= np.linalg.norm(direction)
     return {"position": target + direction * distance, "look_target": target, "eye_up": up}
 
@@ -895,6 +896,19 @@ def _eye_controls(eye: dict | None) -> Any:
     return rrb.EyeControls3D(position=eye["position"], look_target=eye["look_target"], eye_up=eye["eye_up"])
 
 
+def _line_grid(eye: dict | None) -> Any:
+    """The ground grid through the eye's target, perpendicular to its up (Rerun's default plane follows the view
+    coordinates' up, which is not the scene's for a z-up world)."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    if eye is None:
+        return True
+    up = np.asarray(eye["eye_up"], dtype=np.float64)
+    return rrb.LineGrid3D(visible=True, plane=rr.components.Plane3D(
+        normal=up, distance=-float(np.dot(up, eye["look_target"]))))
+
+
 def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | None = None,
                          raw_eyes: dict[str, dict | None] | None = None,
                          views: dict[str, list[str]] | None = None, views3d: dict[str, list[str]] | None = None,
@@ -905,18 +919,15 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
     eye: view_eye() of the reference cameras (None: the viewer frames the view itself); raw_eyes: per method, the
     view_eye() of its own-frame view (from its final estimate); views / views3d: 2D and
     extra 3D view origins per tab; documents: show config and summary; timeline: what the time panel binds to."""
-    import rerun as rr
     import rerun.blueprint as rrb
 
     names = [entity_part(m) for m in methods]
     raw_views = [rrb.Spatial3DView(origin=f"raw/{m}", name=f"{m}: own frame",
-                                   eye_controls=_eye_controls((raw_eyes or {}).get(m))) for m in names]
+                                   eye_controls=_eye_controls((raw_eyes or {}).get(m)),
+                                   line_grid=_line_grid((raw_eyes or {}).get(m))) for m in names]
     if reference:
-        controls = _eye_controls(eye)
-        grid = True if eye is None else rrb.LineGrid3D(visible=True, plane=rr.components.Plane3D(
-            normal=eye["eye_up"], distance=-float(np.dot(eye["eye_up"], eye["look_target"]))))
         main = rrb.Spatial3DView(origin="world", name="reference (grey) vs " + ", ".join(names) + " (aligned)",
-                                 eye_controls=controls, line_grid=grid)
+                                 eye_controls=_eye_controls(eye), line_grid=_line_grid(eye))
         side = list(raw_views)
     else:
         main, side = raw_views[0], raw_views[1:]
