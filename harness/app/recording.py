@@ -278,14 +278,16 @@ def points_near_cameras(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return finite & (d <= radius)
 
 
-def view_eye(world_from_cam: np.ndarray, distance_spreads: float = 3.5) -> dict | None:
+def view_eye(world_from_cam: np.ndarray, distance_spreads: float = 3.5, look_ahead: bool = True) -> dict | None:
     """Where the comparison view's eye starts, from the reference cameras (N, 4, 4): a dict of position,
     look_target and eye_up (world coordinates), or None for fewer than 2 finite cameras.
 
     Up is the cameras' mean image-up direction (-y of the OpenCV camera), so Blender's z-up world stands upright
     too. Forward-facing captures (the cameras look one way) are seen from behind, above and beside the cameras;
     rings and orbits from above at an angle. The eye is `distance_spreads` RMS camera spreads from its target: enough
-    to frame the cameras with their frusta in a wide view (the own-frame view, narrower, takes 5)."""
+    to frame the cameras with their frusta in a wide view (the own-frame view, narrower, takes 5). look_ahead: a
+    forward-facing capture's eye looks one spread past the cameras, into the scene (the own-frame view, which
+    frames the cameras alone, looks at their centre)."""
     poses = np.asarray(world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
     poses = poses[np.isfinite(poses).reshape(len(poses), -1).all(axis=1)]
     if len(poses) < 2:
@@ -307,7 +309,7 @@ def view_eye(world_from_cam: np.ndarray, distance_spreads: float = 3.5) -> dict 
     distance = distance_spreads * spread
     if facing > 0.5:  # forward-facing: behind, above and beside the cameras, looking a little past them
         direction = -0.7 * forward + 0.55 * up + 0.45 * side
-        target = centre + forward * spread
+        target = centre + forward * spread if look_ahead else centre
     else:  # a ring or an orbit: from above at ~50 degrees, closer (the cameras spread across the whole view)
         direction = -0.6 * forward + 0.8 * up
         target = centre
@@ -648,7 +650,7 @@ class Recorder:
         registered = np.asarray(result.registered, dtype=bool) & np.isfinite(poses).reshape(len(poses), -1).all(1)
         sizes = [scene.image_size(i) for i in range(scene.n_images)]
         K = result.K if result.K is not None else scene.K
-        self._raw_eye = view_eye(poses[registered], distance_spreads=RAW_VIEW_SPREADS)
+        self._raw_eye = view_eye(poses[registered], distance_spreads=RAW_VIEW_SPREADS, look_ahead=False)
         sim3 = None
         if self._reference is not None and registered.sum() >= 3:
             from harness.core.metrics import align_sim3

@@ -279,7 +279,8 @@ def bench_blueprint(runs: list[dict]) -> Any:
                 reference = True
                 eye = view_eye(np.asarray(data["ref_world_from_cam"], np.float64))
             poses, registered = np.asarray(data["world_from_cam"], np.float64), np.asarray(data["registered"], bool)
-            raw_eyes[str(run["method"])] = view_eye(poses[registered], distance_spreads=RAW_VIEW_SPREADS)
+            raw_eyes[str(run["method"])] = view_eye(poses[registered], distance_spreads=RAW_VIEW_SPREADS,
+                                                    look_ahead=False)
     entities: set[str] = set()
     timelines: set[str] = set()
     metric_timelines: set[str] = set()
