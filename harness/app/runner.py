@@ -436,7 +436,7 @@ def _score(results: dict, scene, result: MethodResult, recorder, method: str) ->
     reference = scene.world_from_cam if results["status"] == "ok" else None
     metrics = evaluate_poses(result.world_from_cam, reference, result.registered)
     results["metrics"] = _jsonable(metrics)
-    if reference is not None:
+    if results["status"] == "ok":  # also without a reference: the estimate along `frame` in its own frame
         recorder.log_comparison(scene, result)
 
 
