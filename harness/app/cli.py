@@ -14,7 +14,7 @@ import click
 
 from harness.app.cli_common import check_datasets_package as _check_datasets_package
 from harness.app.cli_common import console as _console
-from harness.app.cli_common import user_errors
+from harness.app.cli_common import print_run, user_errors
 from harness.core.errors import HarnessError
 
 
@@ -131,30 +131,11 @@ def run(method, dataset, preset, sets, device, out_dir, data_root, seed, json_pa
     console = _console()
     with console.status(f"[bold]{method}[/] on [bold]{dataset}[/] ..."):
         results = runner.run(prepared)
-    _print_run(results)
+    print_run(results)
     if spawn:
         _open_viewer(Path(results["recording"]))
     if results["status"] != "ok":
         sys.exit(1)
-
-
-def _print_run(results: dict) -> None:
-    from harness.app.tables import markdown_table
-
-    status = results["status"]
-    line = f"{results['method']} on {results['dataset']}: {status}, registered {results['n_registered']}/{results['n_images']}"
-    if results.get("error"):
-        line += f" ({results['error']})"
-    click.echo(line)
-    metrics = {k: v for k, v in results.get("metrics", {}).items() if v is not None}
-    if metrics:
-        click.echo("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()))
-    stats = {k: v for k, v in results.get("stats", {}).items() if isinstance(v, (int, float))}
-    if stats:
-        click.echo("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
-    click.echo(f"  time: {results['time_s'].get('total', 0):.1f} s; recording: {results['recording']}; json: {results['_json_path']}")
-    if status == "ok" and metrics:
-        click.echo(markdown_table([results]))
 
 
 @main.command()
@@ -233,6 +214,12 @@ main.add_command(_bench_command)
 from harness.app.commands.sweep import sweep as _sweep_command  # noqa: E402
 
 main.add_command(_sweep_command)
+from harness.app.commands.score import score as _score_command  # noqa: E402
+
+main.add_command(_score_command)
+from harness.app.commands.export import export as _export_command  # noqa: E402
+
+main.add_command(_export_command)
 
 if __name__ == "__main__":
     main()
