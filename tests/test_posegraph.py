@@ -116,3 +116,21 @@ def test_translations_from_directions_fix_lengths_on_a_non_collinear_window():
     exact = solve_translations_directions(T[:, :3, :3], edges, rel[:, :3, 3], 0.02, anchor=0,
                                           anchor_centre=T[0, :3, 3])
     assert np.allclose(exact, T[:, :3, 3], atol=1e-6)
+
+
+def test_pose_graph_translation_weights_apart_from_rotation_weights():
+    """Edges whose translations are all 30 % too long but whose rotations are right: zero translation weights keep
+    them out of the centre solve only, and the exact answer comes back; with one weight for both they bias the
+    centres (too many to be rejected as outliers)."""
+    rng = np.random.default_rng(6)
+    T = _trajectory(10, rng)
+    edges = window_edges(10, 2)
+    rel = _relative(T, edges)
+    long_edges = edges[:, 1] - edges[:, 0] == 2
+    rel[long_edges, :3, 3] *= 1.3
+    w_trans = np.where(long_edges, 0.0, 1.0)
+    est, registered = pose_graph(10, edges, rel, np.ones(len(edges)), anchor=0, anchor_world_from_cam=T[0],
+                                 translation_weights=w_trans)
+    assert registered.all() and np.allclose(est, T, atol=1e-7)
+    biased, _ = pose_graph(10, edges, rel, np.ones(len(edges)), anchor=0, anchor_world_from_cam=T[0])
+    assert np.abs(biased[:, :3, 3] - T[:, :3, 3]).max() > 1e-2

@@ -288,6 +288,7 @@ def pose_graph(
     anchor_world_from_cam: np.ndarray | None = None,
     robust_rot_deg: float = 5.0,
     length_prior_weight: float | None = None,
+    translation_weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """world_from_cam (N, 4, 4) and registered (N,) bool from relative poses i_from_j (E, 4, 4) on edges (E, 2).
 
@@ -295,16 +296,19 @@ def pose_graph(
     `anchor_world_from_cam` (default identity). Unconnected cameras are NaN and not registered.
     length_prior_weight: None trusts the relative translations as vectors (`solve_translations`); a number trusts
     their directions and uses their lengths as a prior of that weight (`solve_translations_directions`).
+    weights (E,) weight the edges in the rotation averaging, and in the centre solve unless translation_weights (E,)
+    are given (an edge's rotation and translation may be known to different accuracies).
     """
     edges = np.asarray(edges, dtype=int).reshape(-1, 2)
     i_from_j = np.asarray(i_from_j, np.float64).reshape(-1, 4, 4)
     anchor_pose = np.eye(4) if anchor_world_from_cam is None else np.asarray(anchor_world_from_cam, np.float64)
     R, connected = average_rotations(n, edges, i_from_j[:, :3, :3], weights, anchor, anchor_pose[:3, :3],
                                      robust_scale_rad=np.deg2rad(robust_rot_deg))
+    w_trans = weights if translation_weights is None else translation_weights
     if length_prior_weight is None:
-        c = solve_translations(R, edges, i_from_j[:, :3, 3], weights, anchor, anchor_pose[:3, 3])
+        c = solve_translations(R, edges, i_from_j[:, :3, 3], w_trans, anchor, anchor_pose[:3, 3])
     else:
-        c = solve_translations_directions(R, edges, i_from_j[:, :3, 3], length_prior_weight, weights, anchor,
+        c = solve_translations_directions(R, edges, i_from_j[:, :3, 3], length_prior_weight, w_trans, anchor,
                                           anchor_pose[:3, 3])
     registered = connected & np.isfinite(c).all(1)
     out = np.full((n, 4, 4), np.nan)
