@@ -187,12 +187,13 @@ class _ReducedCameraSystem:
     dense   Y and W as dense (6C, 3P) matrices and one BLAS product: (6C)^2 3P multiply-adds whatever the
             visibility, so it wins only when the tracks are long (forward-facing scenes: each point in half the
             views) and the matrices are small (<= 1e7 entries).
-    Measured on this machine: one block entry costs about as much as 60 dense multiply-adds.
+    Measured on this machine: one block entry costs about as much as 25 dense multiply-adds.
     """
 
     DENSE_MAX_ENTRIES = 10_000_000
-    DENSE_FLOPS_PER_BLOCK_ENTRY = 60.0
+    DENSE_FLOPS_PER_BLOCK_ENTRY = 25.0
     CHUNK_BLOCKS = 256
+    GEMM_MIN_PAIRS = 48  # mean pairs per block from which a BLAS product per block beats one vectorised reduction
 
     def __init__(self, cam_slot: np.ndarray, point: np.ndarray, n_cams: int, n_points: int) -> None:
         """cam_slot (Mf,): free-camera slot of each free observation; point (Mf,): its point."""
@@ -237,14 +238,23 @@ class _ReducedCameraSystem:
         cu, cv = self.block_cams
         sums = np.empty((len(cu), 6, 6))
         bounds = self.block_bounds
+        # observations as (3, 6) row blocks: a gather then lays a block's pairs out as (3n, 6) without a copy
+        Yt = np.ascontiguousarray(Y.transpose(0, 2, 1))
+        Wt = np.ascontiguousarray(W.transpose(0, 2, 1))
         for k in range(0, len(cu), self.CHUNK_BLOCKS):
-            # the chunk's pairs as (6, 3 n) matrices: each block is then one BLAS product of column slices
-            lo, hi = bounds[k], bounds[min(k + self.CHUNK_BLOCKS, len(cu))]
-            Ya = Y[self.pair_a[lo:hi]].transpose(1, 0, 2).reshape(6, -1)
-            Wb = W[self.pair_b[lo:hi]].transpose(1, 0, 2).reshape(6, -1)
-            for q in range(k, min(k + self.CHUNK_BLOCKS, len(cu))):
-                s0, s1 = 3 * (bounds[q] - lo), 3 * (bounds[q + 1] - lo)
-                sums[q] = Ya[:, s0:s1] @ Wb[:, s0:s1].T
+            k1 = min(k + self.CHUNK_BLOCKS, len(cu))
+            lo, hi = bounds[k], bounds[k1]
+            Ya = Yt[self.pair_a[lo:hi]].reshape(-1, 6)
+            Wb = Wt[self.pair_b[lo:hi]].reshape(-1, 6)
+            if hi - lo >= self.GEMM_MIN_PAIRS * (k1 - k):
+                # large blocks (long tracks): one BLAS product (6 x 3n)(3n x 6) per block
+                for q in range(k, k1):
+                    s0, s1 = 3 * (bounds[q] - lo), 3 * (bounds[q + 1] - lo)
+                    sums[q] = Ya[s0:s1].T @ Wb[s0:s1]
+            else:
+                # small blocks (short tracks): row outer products, summed per block by one reduction
+                rows = Ya[:, :, None] * Wb[:, None, :]
+                sums[k:k1] = np.add.reduceat(rows, 3 * (bounds[k:k1] - lo), axis=0)
         S = np.zeros((self.n_cams, 6, self.n_cams, 6))
         S[cu, :, cv, :] = sums
         off = cu != cv

@@ -195,11 +195,18 @@ class IncrementalMapper:
         vis[vpos, grp] = True
         return triangulate_nonlinear(self._P(views), uv, X, vis)
 
-    def filter_points(self) -> int:
+    def filter_points(self, track_ids: np.ndarray | None = None) -> int:
         """Deactivate observations with large reprojection error or behind the camera; drop points with
-        < 2 active observations or a tiny triangulation angle. Returns the number of observations dropped."""
+        < 2 active observations or a tiny triangulation angle. Returns the number of observations dropped.
+
+        track_ids: only these tracks (after a registration without BA only the new view's tracks changed; the
+        whole model is filtered after each global BA)."""
         t = self.tracks
         has_pt = np.isfinite(self.r.points[:, 0])
+        if track_ids is not None:
+            only = np.zeros(t.n_tracks, bool)
+            only[track_ids] = True
+            has_pt &= only
         sel = np.flatnonzero(self._usable_obs() & has_pt[t.obs_track])
         e, z = self._obs_errors(sel)
         bad = (e > self.cfg["max_reproj_px"]) | (z <= 0)
@@ -454,11 +461,13 @@ class IncrementalMapper:
     def register_next(self, failed: dict) -> int | None:
         """Register the unregistered image with the most 2D-3D matches. Returns its index or None."""
         n = len(self.r.registered)
+        t = self.tracks
+        has_pt = np.isfinite(self.r.points[:, 0])
+        # 2D-3D matches of every image at once (one pass over the observations, not one per image)
+        n_2d3d = np.bincount(t.obs_image[has_pt[t.obs_track]], minlength=n)
         counts = {}
-        for img in range(n):
-            if self.r.registered[img]:
-                continue
-            c = len(self._correspondences_2d3d(img))
+        for img in map(int, np.flatnonzero(~self.r.registered)):
+            c = int(n_2d3d[img])
             if c >= self.cfg["min_pnp_inliers"] and c > failed.get(img, -1):
                 counts[img] = c
         for img in sorted(counts, key=lambda k: -counts[k]):
@@ -557,9 +566,12 @@ class IncrementalMapper:
                 # between global passes: the new view with its neighbours (COLMAP's local BA), so the poses the
                 # next registrations rest on do not drift while the model grows by ba_growth
                 if self.cfg["ba_local_size"] > 0:
-                    self.bundle(self.cfg["ba_local_max_nfev"], float(self.cfg["ba_ftol"]), self.local_views(img))
+                    local = self.local_views(img)
+                    self.bundle(self.cfg["ba_local_max_nfev"], float(self.cfg["ba_ftol"]), local)
                     self.triangulate(self._tracks_of(img))
-                self.filter_points()
+                    self.filter_points(np.unique(self.tracks.obs_track[np.isin(self.tracks.obs_image, local)]))
+                else:
+                    self.filter_points(self._tracks_of(img))
             self._log_progress()
         self._global_refine(self.cfg["final_ba_max_nfev"], rounds=3, ftol=1e-6)
         self.r.stats["mean_reproj_error_px"] = self.mean_reprojection_error()
