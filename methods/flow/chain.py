@@ -12,6 +12,15 @@ methods.transnet sit beside or above it). What an estimator gives it:
                                                  min_support): e.g. methods.flow.twoview.EpipolarSupportCheck, or
                                                  `support_from_estimate` when the estimator's own fit measured it.
 
+Edge weights in the graph (`edge_weights`): an estimator that predicts its own uncertainty (PairEstimate.log_var,
+transnet's uncertainty head) gets each edge weighted by the inverse of its predicted variance, inflated where the
+edge check's support is low (`uncertainty_edge_weights`); and a non-consecutive edge that disagrees with the chain's
+composition over its span by more than `gate` predicted sigmas is dropped (`chain_consistency_gate`). With calibrated
+variances the weighted graph is the least-squares combination of the chain's edges and more, so extra edges only
+add information; an edge the network got badly wrong while claiming confidence disagrees with the chain and is
+gated; where the network claims too little uncertainty everywhere, the gate drops edges and the graph falls back
+towards the chain.
+
 Conventions: a pair (i, j) with i < j carries `i_from_j` (4, 4), the pose of camera j in camera i's frame
 (`world_from_cam[j] = world_from_cam[i] @ i_from_j`). Its translation is in units of the median scene depth seen by
 camera i (both methods use that unit, so relative translations from different pairs are comparable and the chain
@@ -60,6 +69,13 @@ class ChainOptions(FlowOptions):
                                "vectors (c_j - c_i = R_i t_ij as given) or directions (lengths only a weak prior)",
                                choices=("vectors", "directions"))
     length_prior: float = option(0.02, "graph, translations=directions: weight of the length prior", minimum=0.0)
+    edge_weights: str = option("auto", "graph: uncertainty (each edge by the estimator's predicted variance and its "
+                               "flow support, with the chain-consistency gate), uniform (every kept edge alike), or "
+                               "auto (uncertainty where the estimator predicts it)",
+                               choices=("auto", "uncertainty", "uniform"))
+    gate: float = option(3.0, "graph, uncertainty weights: drop a non-consecutive edge whose rotation or translation "
+                         "direction disagrees with the chain's composition over its span by more than this many "
+                         "predicted sigmas (0: no gate)", minimum=0.0)
     anchor: str = option("identity", "first camera's pose: identity, or reference (the scene's first reference "
                          "pose, the seed's one known pose; reads the reference)", choices=("identity", "reference"))
     flow_epe: bool = option(True, "hand every pair's flow to the run's probe, which scores its end-point error "
@@ -77,12 +93,15 @@ class PairEstimate:
 
     support: (E,) the epipolar support each pair's flow had in the estimator's own two-view fit, where its fit
     measures one (flow-essential); read only by the edge check `support_from_estimate`.
+    log_var: (E, 2) the estimator's own prediction of log(expected squared error [rad^2]) of each pair's rotation
+    and translation direction (transnet's uncertainty head), or None; read by the graph's uncertainty weights.
     """
 
     i_from_j: np.ndarray
     weights: np.ndarray
     stats: dict = field(default_factory=dict)
     support: np.ndarray | None = None
+    log_var: np.ndarray | None = None
 
 
 # The graph's edge check: (pairs E (i, j), flows E (H, W, 2), K (N, 3, 3), the estimate) -> (E,) support in [0, 1].
@@ -94,6 +113,75 @@ def support_from_estimate(pairs, flows, K: np.ndarray, estimate: PairEstimate) -
     if estimate.support is None:
         raise ValueError("support_from_estimate: the estimator gave no support")
     return np.asarray(estimate.support, dtype=np.float64)
+
+
+# support below this is treated as this when it inflates a variance (a consecutive edge is kept whatever its support)
+MIN_SUPPORT_FACTOR = 0.1
+
+
+def edge_variances(log_var: np.ndarray, support: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(var_rot, var_dir) (E,) [rad^2]: the predicted variances exp(log_var), divided by support^2 (support in [0, 1]
+    from the edge check, floored at MIN_SUPPORT_FACTOR; None: 1), so a flow only partly explained by a rigid motion
+    makes the pose from it count less."""
+    var = np.exp(np.asarray(log_var, np.float64).reshape(-1, 2))
+    factor = 1.0 if support is None else np.maximum(np.asarray(support, np.float64), MIN_SUPPORT_FACTOR) ** 2
+    return var[:, 0] / factor, var[:, 1] / factor
+
+
+def uncertainty_edge_weights(rel: np.ndarray, var_rot: np.ndarray, var_dir: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation weights, translation weights) (E,) for `pose_graph`, each normalised to median 1 over finite edges.
+
+    Rotation: 1 / var_rot. Translation: the centre equation c_j - c_i = R_i t_ij has a residual of about
+    |t_ij| x (direction error), and the length is no better known than the direction, so 1 / (|t_ij|^2 var_dir):
+    longer edges, whose absolute error is larger, count less.
+    """
+    length2 = np.sum(np.asarray(rel, np.float64)[:, :3, 3] ** 2, axis=1)
+    w_rot = 1.0 / np.maximum(var_rot, 1e-12)
+    w_trans = 1.0 / np.maximum(length2 * var_dir, 1e-18)
+
+    def normalised(w):
+        ok = np.isfinite(w) & (w > 0)
+        return np.where(ok, w / np.median(w[ok]), 0.0) if ok.any() else np.ones_like(w)
+
+    return normalised(w_rot), normalised(w_trans)
+
+
+def chain_consistency_gate(pairs: np.ndarray, rel: np.ndarray, var_rot: np.ndarray, var_dir: np.ndarray,
+                           gate: float) -> np.ndarray:
+    """(E,) bool: non-consecutive edges (i, j) that disagree with the chain's composition over their span.
+
+    The chain's relative pose over (i, j) is the product of the consecutive steps k_from_(k+1), k = i..j-1. The
+    edge and the composition are compared by the angle between their rotations and between their translation
+    directions; each disagreement is tested against `gate` x its predicted sigma, the sum of the edge's variance and
+    the chain's over the span (rotation: the steps' rotation variances add; direction: each step's direction
+    variance weighted by (|t_k| / |t_span|)^2, plus the steps' rotation variances, which turn later steps). Edges
+    spanning a failed consecutive pair (NaN) are not gated. Consecutive edges never are.
+    """
+    from harness.core.geometry import rotation_angle_between
+    from harness.core.metrics import translation_direction_error_deg
+
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    out = np.zeros(len(pairs), bool)
+    if gate <= 0:
+        return out
+    step_of = {(int(i), int(j)): e for e, (i, j) in enumerate(pairs) if j == i + 1}
+    for e, (i, j) in enumerate(pairs):
+        if j - i < 2 or not np.isfinite(rel[e]).all():
+            continue
+        steps = [step_of.get((k, k + 1)) for k in range(i, j)]
+        if any(s is None or not np.isfinite(rel[s]).all() for s in steps):
+            continue
+        composed = np.eye(4)
+        for s in steps:
+            composed = composed @ rel[s]
+        span = np.linalg.norm(composed[:3, 3])
+        rot_var = var_rot[e] + sum(var_rot[s] for s in steps)
+        dir_var = var_dir[e] + sum((np.linalg.norm(rel[s][:3, 3]) / max(span, 1e-12)) ** 2 * var_dir[s]
+                                   + var_rot[s] for s in steps)
+        d_rot = float(rotation_angle_between(rel[e][None, :3, :3], composed[None, :3, :3])[0])
+        d_dir = float(np.radians(translation_direction_error_deg(rel[e][None, :3, 3], composed[None, :3, 3])[0]))
+        out[e] = d_rot ** 2 > gate ** 2 * rot_var or (np.isfinite(d_dir) and d_dir ** 2 > gate ** 2 * dir_var)
+    return out
 
 
 def pairs_for(n: int, chain: str, window: int) -> np.ndarray:
@@ -176,13 +264,27 @@ def run_flow_chain(
         est = estimate(pair_list, flows)
 
     rel = est.i_from_j.copy()
-    n_dropped = 0
+    n_dropped = n_gated = 0
+    support = None
     if check_edges:
         with timer("edge_check"):
             support = np.asarray(edge_check(pair_list, flows, inputs.K, est), dtype=np.float64)
         drop = (pairs[:, 1] - pairs[:, 0] > 1) & ~(support >= options.min_support)
         rel[drop] = np.nan
         n_dropped = int(drop.sum())
+    weighting = options.edge_weights
+    if weighting == "auto":
+        weighting = "uncertainty" if est.log_var is not None else "uniform"
+    if options.chain == "graph" and weighting == "uncertainty" and est.log_var is None:
+        raise HarnessError("edge_weights=uncertainty: this estimator predicts no uncertainty (use uniform or auto)")
+    rot_weights, trans_weights = est.weights, None
+    if options.chain == "graph" and weighting == "uncertainty":
+        var_rot, var_dir = edge_variances(est.log_var, support)
+        gated = chain_consistency_gate(pairs, rel, var_rot, var_dir, options.gate)
+        rel[gated] = np.nan
+        n_gated = int(gated.sum())
+        w_rot, w_trans = uncertainty_edge_weights(rel, var_rot, var_dir)
+        rot_weights, trans_weights = est.weights * w_rot, est.weights * w_trans
     ok = np.isfinite(rel).reshape(len(rel), -1).all(1)
     with timer("chain"):
         if options.chain == "sequential":
@@ -192,11 +294,14 @@ def run_flow_chain(
             registered = np.ones(n, bool)
         else:
             prior = options.length_prior if options.translations == "directions" else None
-            world_from_cam, registered = pose_graph(n, pairs[ok], rel[ok], est.weights[ok], anchor=0,
-                                                    anchor_world_from_cam=anchor_pose, length_prior_weight=prior)
+            world_from_cam, registered = pose_graph(
+                n, pairs[ok], rel[ok], rot_weights[ok], anchor=0, anchor_world_from_cam=anchor_pose,
+                length_prior_weight=prior, translation_weights=None if trans_weights is None else trans_weights[ok])
 
     stats: dict = {"n_pairs": int(len(pairs)), "n_pairs_failed": int((~ok).sum()),
-                   "n_pairs_dropped_support": n_dropped, "n_loop_candidates": int(is_loop.sum()),
+                   "n_pairs_dropped_support": n_dropped, "n_pairs_gated": n_gated,
+                   "edge_weights": weighting if options.chain == "graph" else "none (sequential)",
+                   "n_loop_candidates": int(is_loop.sum()),
                    "n_loop_edges": int((is_loop & ok).sum()), **est.stats}
     _record(recorder, probe, inputs, options, pair_list, flows, est.i_from_j, rel, ok, world_from_cam, registered)
     return MethodResult(world_from_cam, registered, stats=stats, time_s=timer.times)

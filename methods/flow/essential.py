@@ -48,6 +48,9 @@ class FlowEssentialOptions(ChainOptions):
     translations: str = option("directions", "graph: how the centres are solved once the rotations are averaged: "
                                "vectors (c_j - c_i = R_i t_ij as given) or directions (lengths only a weak prior)",
                                choices=("vectors", "directions"))
+    # the two-view fit predicts no uncertainty of its own, so its graph weights every kept edge alike
+    edge_weights: str = option("auto", "graph: uniform (every kept edge alike), or auto (the same here: this "
+                               "estimator predicts no uncertainty)", choices=("auto", "uniform"))
     grid_step: int = option(6, "correspondence grid spacing [px of the image]", minimum=1)
     threshold_px: float = option(1.0, "RANSAC inlier threshold on the epipolar error [px]", minimum=1e-6)
     robust: str = option("magsac", "robust estimator: ransac (cv2.RANSAC) or magsac (cv2.USAC_MAGSAC)",
