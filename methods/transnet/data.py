@@ -1,6 +1,12 @@
 """Training pairs for TransformationNet: synthetic scenes generated on the fly (exact relative poses), their flows and
 labels, and the seed's augmentations done exactly on the flow field.
 
+Scenes come from the procedural generator (datasets.synthetic), the photographic planes (methods/transnet/photo.py)
+or real LLFF captures; a spec's "degrade" key applies a real camera's degradations to its images before the flow
+(methods.transnet.photo.degrade_views). The flow is the method's own DIS flow, so the labels are exact and the flow
+carries DIS's real errors; each pair keeps its flow's median end-point error against the ground truth where the
+scene has depth (`PairPool.flow_epe`), so training can tell pairs whose flow failed.
+
 A sample is (flow (h, w, 2) float32 at the working resolution in working pixels, K_work (3, 3), target i_from_j
 (4, 4) with the translation in units of the median z-depth of camera i). The network sees flow / focal.
 
@@ -68,13 +74,15 @@ def median_depth_from_flow(flow: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, i
 
 @dataclass
 class PairPool:
-    """Precomputed pairs: flows (P, h, w, 2) float32 [working px], K (P, 3, 3), targets (P, 4, 4), scene ids (P,)."""
+    """Precomputed pairs: flows (P, h, w, 2) float32 [working px], K (P, 3, 3), targets (P, 4, 4), scene ids (P,),
+    flow_epe (P,) median end-point error [px at the flow resolution] of each pair's flow (NaN: no depth to tell)."""
 
     flows: np.ndarray
     K: np.ndarray
     targets: np.ndarray
     scene_ids: np.ndarray
     scenes: list = field(default_factory=list)  # provenance: one dict per scene
+    flow_epe: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.flows)
@@ -87,21 +95,25 @@ def scene_pairs(n_views: int, max_gap: int, both_directions: bool = True) -> lis
 
 def pairs_from_scene(scene, pairs, work_wh, flow_cfg, depth_unit: str = "depth", scene_id: int = 0,
                      max_flow_epe_px: float = 0.0) -> dict:
-    """Flows (working res), K_work and targets of `pairs` in a scene. depth_unit "depth" (scene.depth) or "flow".
+    """Flows (working res), K_work, targets and flow EPEs of `pairs` in a scene. depth_unit "depth" (scene.depth) or
+    "flow".
 
     max_flow_epe_px > 0 (scenes with depth only): pairs whose flow has a median end-point error above it against
-    the ground-truth flow are left out (flow that locked onto periodic texture teaches nothing but noise).
+    the ground-truth flow are left out (flow that locked onto periodic texture teaches nothing but noise);
+    0 keeps them, with their EPE in "flow_epe" (the trainer then decides).
     """
-    flows, Ks, targets = [], [], []
+    from datasets.synthetic import gt_flow
+    from methods.flow.dense import endpoint_error
+
+    flows, Ks, targets, epes = [], [], [], []
     for i, j in pairs:
         h, w = scene.images[i].shape[:2]
         flow = dense_flow(scene.images[i], scene.images[j], flow_cfg)
-        if max_flow_epe_px > 0 and scene.depth is not None:
-            from datasets.synthetic import gt_flow
-            from methods.flow.dense import endpoint_error
-
+        epe = float("nan")
+        if scene.depth is not None:
             gt, valid = gt_flow(scene, i, j)
-            if not endpoint_error(flow, gt, valid)["epe_median"] <= max_flow_epe_px:
+            epe = endpoint_error(flow, gt, valid)["epe_median"]
+            if max_flow_epe_px > 0 and not epe <= max_flow_epe_px:
                 continue
         rel = invert_pose(scene.world_from_cam[i]) @ scene.world_from_cam[j]
         if depth_unit == "depth":
@@ -111,20 +123,26 @@ def pairs_from_scene(scene, pairs, work_wh, flow_cfg, depth_unit: str = "depth",
         flows.append(resize_flow(flow, work_wh))
         Ks.append(work_intrinsics(scene.K[i], (w, h), work_wh))
         targets.append(rel)
+        epes.append(epe)
     if not flows:
         return {"flows": np.zeros((0, work_wh[1], work_wh[0], 2), np.float32), "K": np.zeros((0, 3, 3)),
-                "targets": np.zeros((0, 4, 4)), "scene_ids": np.zeros(0, int)}
+                "targets": np.zeros((0, 4, 4)), "scene_ids": np.zeros(0, int), "flow_epe": np.zeros(0)}
     return {"flows": np.stack(flows), "K": np.stack(Ks), "targets": np.stack(targets),
-            "scene_ids": np.full(len(flows), scene_id)}
+            "scene_ids": np.full(len(flows), scene_id), "flow_epe": np.array(epes)}
 
 
 def build_pool(specs: list[dict], work_wh, flow_cfg, max_gap: int, load_scene, progress=None,
                gap_by_dataset: dict | None = None, max_flow_epe_px: float = 0.0) -> PairPool:
-    """Render every scene spec (dataset name + loader options) and collect its pairs (both directions, gap <= max_gap,
-    or gap_by_dataset[dataset]); see `pairs_from_scene` for max_flow_epe_px."""
+    """Render every scene spec (dataset name + loader options, optionally "degrade": a seed for
+    methods.transnet.photo.degrade_views) and collect its pairs (both directions, gap <= max_gap, or
+    gap_by_dataset[dataset]); see `pairs_from_scene` for max_flow_epe_px."""
     parts, prov = [], []
     for sid, spec in enumerate(specs):
         scene = load_scene(spec["dataset"], options=spec.get("options", {}))
+        if spec.get("degrade") is not None:
+            from methods.transnet.photo import degrade_views
+
+            scene.images = degrade_views(scene.images, np.random.default_rng([int(spec["degrade"]), 17]))
         unit = "depth" if scene.depth is not None else "flow"
         gap = (gap_by_dataset or {}).get(spec["dataset"], max_gap)
         parts.append(pairs_from_scene(scene, scene_pairs(scene.n_images, gap), work_wh, flow_cfg, unit, sid,
@@ -137,7 +155,52 @@ def build_pool(specs: list[dict], work_wh, flow_cfg, max_gap: int, load_scene, p
     keep = [p for p in parts if len(p["targets"]) and np.isfinite(p["targets"]).all(axis=(1, 2)).any()]
     cat = {k: np.concatenate([p[k] for p in keep]) for k in keep[0]}
     ok = np.isfinite(cat["targets"]).reshape(len(cat["targets"]), -1).all(1)
-    return PairPool(cat["flows"][ok], cat["K"][ok], cat["targets"][ok], cat["scene_ids"][ok], prov)
+    return PairPool(cat["flows"][ok], cat["K"][ok], cat["targets"][ok], cat["scene_ids"][ok], prov,
+                    cat["flow_epe"][ok])
+
+
+# Bump when what a pool holds for the same specs changes (invalidates cached pools).
+POOL_VERSION = 1
+
+
+def cached_pool(specs: list[dict], work_wh, flow_cfg, max_gap: int, load_scene, progress=None,
+                gap_by_dataset: dict | None = None, max_flow_epe_px: float = 0.0, cache: bool = True) -> PairPool:
+    """`build_pool`, kept in $HARNESS_CACHE/transnet_pools/<key>.npz (default ~/.cache/pose-harness/...) by a digest
+    of everything that makes the pool (specs, working size, flow options, gaps, EPE filter, POOL_VERSION, and the
+    scene generators' versions), so retraining with other training options skips rendering and flow. The pool is a
+    deterministic function of that key: cached or not, training gets the same arrays."""
+    import hashlib
+    import json
+    import os
+    from pathlib import Path
+
+    from datasets.synthetic import GENERATOR_VERSION
+    from harness.core.atomic import atomic_write_npz
+    from methods.flow.dense import flow_config
+    from methods.transnet.photo import PHOTO_VERSION
+
+    if not cache:
+        return build_pool(specs, work_wh, flow_cfg, max_gap, load_scene, progress, gap_by_dataset, max_flow_epe_px)
+    payload = json.dumps({"specs": specs, "work_wh": list(work_wh), "flow": flow_config(flow_cfg), "max_gap": max_gap,
+                          "gaps": gap_by_dataset or {}, "epe": max_flow_epe_px, "pool": POOL_VERSION,
+                          "synthetic": GENERATOR_VERSION, "photo": PHOTO_VERSION}, sort_keys=True)
+    key = hashlib.sha256(payload.encode()).hexdigest()[:20]
+    base = os.environ.get("HARNESS_CACHE")
+    path = (Path(base) if base else Path.home() / ".cache" / "pose-harness") / "transnet_pools" / f"{key}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as f:
+                return PairPool(f["flows"], f["K"], f["targets"], f["scene_ids"], json.loads(str(f["scenes"])),
+                                f["flow_epe"])
+        except Exception:  # a damaged cache file is rebuilt (numpy raises several kinds)
+            pass
+    pool = build_pool(specs, work_wh, flow_cfg, max_gap, load_scene, progress, gap_by_dataset, max_flow_epe_px)
+    try:
+        atomic_write_npz(path, flows=pool.flows, K=pool.K, targets=pool.targets, scene_ids=pool.scene_ids,
+                         flow_epe=pool.flow_epe, scenes=np.array(json.dumps(pool.scenes)))
+    except OSError:
+        pass  # an unwritable cache only costs a rebuild next time
+    return pool
 
 
 def _rotation_homography_flow(flow: np.ndarray, K: np.ndarray, R_aug: np.ndarray) -> np.ndarray:

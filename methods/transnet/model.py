@@ -17,10 +17,18 @@ Outputs go through tanh(x / temperature) (the seed's "dividing the parameter in 
 magnitude"). Translation is in units of `t_scale` x (median scene depth of camera i); rotation is either the 9 matrix
 entries (seed; projected to SO(3) at inference) or the 6D representation of Zhou et al. 2019 (Gram-Schmidt).
 
+Uncertainty (`uncertainty`, not in the seed): a small MLP on the two heads' pooled features (detached, so it reads
+what the pose branches compute without changing them) predicts log_var (B, 2), the log of the expected squared
+rotation error [rad^2] and squared translation-direction error [rad^2] of this very prediction (trained by a Gaussian
+negative log-likelihood on the detached errors, methods/transnet/train.py). The pose graph weights each edge by it
+(methods/flow/chain.py).
+
 Pose convention of the outputs: the relative pose i_from_j (camera j in camera i's frame) for flow i -> j.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn as nn
@@ -34,7 +42,10 @@ MODEL_DEFAULTS: dict = {
     "flow_gain": 10.0,  # normalised flow is ~0.01-0.1; multiplied by this before the first conv
     "work_h": 48,
     "work_w": 64,
+    "uncertainty": False,  # predict log_var (B, 2); off here so checkpoints without the layer still load
 }
+# log_var is clamped to this range [log rad^2]: 1e-7 rad^2 (0.02 deg) to e^1 rad^2 (95 deg)
+LOG_VAR_RANGE = (-16.0, 1.0)
 
 
 class BasicBlock(nn.Module):
@@ -65,9 +76,10 @@ class Head(nn.Module):
         self.fc = nn.Linear(c_mid, n_out)
         self.temperature = temperature
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tanh output (B, n_out), pooled features (B, c_mid))."""
         y = self.block(x).mean(dim=(2, 3))
-        return torch.tanh(self.fc(y) / self.temperature)
+        return torch.tanh(self.fc(y) / self.temperature), y
 
 
 def normalised_grid(h: int, w: int, K_work: torch.Tensor) -> torch.Tensor:
@@ -89,7 +101,8 @@ def rotation_from_6d(x: torch.Tensor) -> torch.Tensor:
 
 
 class TransformationNet(nn.Module):
-    """See the module docstring. forward(flow_norm (B,2,H,W), K_work (B,3,3)) -> dict(t (B,3), rot_raw, R (B,3,3))."""
+    """See the module docstring. forward(flow_norm (B,2,H,W), K_work (B,3,3)) -> dict(t (B,3), rot_raw, R (B,3,3),
+    residual, and log_var (B, 2) [log rad^2: rotation, translation direction] when `uncertainty` is on)."""
 
     def __init__(self, config: dict | None = None) -> None:
         super().__init__()
@@ -115,6 +128,12 @@ class TransformationNet(nn.Module):
             nn.init.zeros_(self.r_head.fc.weight)
             with torch.no_grad():
                 self.r_head.fc.bias.copy_(torch.eye(3).flatten() * 2.0)
+        self.uncertainty = None
+        if cfg["uncertainty"]:
+            self.uncertainty = nn.Sequential(nn.Linear(8 * c, 2 * c), nn.ReLU(inplace=True), nn.Linear(2 * c, 2))
+            nn.init.zeros_(self.uncertainty[2].weight)
+            with torch.no_grad():  # start at (10 degrees)^2 for both
+                self.uncertainty[2].bias.fill_(2.0 * math.log(math.radians(10.0)))
 
     def _input(self, flow: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
         x = flow * float(self.config["flow_gain"])
@@ -124,18 +143,21 @@ class TransformationNet(nn.Module):
         b, _, h, w = flow_norm.shape
         grid = normalised_grid(h, w, K_work)
         feat = self.shared(self._input(flow_norm, grid))
-        t = self.t_head(feat)
+        t, t_feat = self.t_head(feat)
         rho = F.interpolate(self.magnitude(feat), size=(h, w), mode="bilinear", align_corners=False)
         x, y = grid[:, 0], grid[:, 1]
         induced = torch.stack([-t[:, 0, None, None] + x * t[:, 2, None, None],
                                -t[:, 1, None, None] + y * t[:, 2, None, None]], 1)
         residual = flow_norm - rho * induced
-        raw = self.r_head(self.shared(self._input(residual, grid)))
+        raw, r_feat = self.r_head(self.shared(self._input(residual, grid)))
         if self.config["rot_repr"] == "6d":
             R = rotation_from_6d(raw)
         else:
             R = raw.view(b, 3, 3)
-        return {"t": t, "rot_raw": raw, "R": R, "residual": residual}
+        out = {"t": t, "rot_raw": raw, "R": R, "residual": residual}
+        if self.uncertainty is not None:
+            out["log_var"] = self.uncertainty(torch.cat([t_feat, r_feat], 1).detach()).clamp(*LOG_VAR_RANGE)
+        return out
 
 
 def geodesic_angle(R_a: torch.Tensor, R_b: torch.Tensor) -> torch.Tensor:
