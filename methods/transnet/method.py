@@ -20,6 +20,13 @@ Graph edges (chain=graph) are checked by the two-view epipolar support on the fl
 fit, and the pair is dropped when fewer than `min_support` of its correspondences lie near that fit's epipolar
 lines. The network's pose is not what is checked: the check catches flows that failed (periodic texture, motion too
 large for DIS), which the network cannot see, and it is what keeps transnet's graph good (methods/transnet/README.md).
+With a checkpoint that predicts its own uncertainty (model.py `uncertainty`), the graph weights every edge by the
+predicted variances, inflated by low support, and gates edges that disagree with the chain beyond them
+(`edge_weights`, `gate`; methods/flow/chain.py); the support is then also computed for consecutive pairs' weights.
+
+Adaptation (`adapt`, off by default): before predicting, a copy of the network is fine-tuned on the run's own pairs
+with an epipolar-consistency loss on their flows (methods/transnet/adapt.py); it reads no reference. The stats record
+whether it ran ("adapt") and the epipolar residual before and after.
 """
 
 from __future__ import annotations
@@ -44,33 +51,54 @@ from methods.flow.twoview import EpipolarSupportCheck
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "default.pt"
 
 
-def predict_relative_poses(model, t_scale: float, flows: list[np.ndarray], Ks: list[np.ndarray],
-                           device: str = "cpu", batch: int = 64) -> np.ndarray:
-    """i_from_j (E, 4, 4) for flows i -> j (H, W, 2) [px] with camera-i intrinsics Ks (3, 3) of the flow's image.
-
-    Rotation: the network's matrix projected to SO(3) (SVD); translation: network output x t_scale, in median-depth
-    units of camera i.
-    """
-    import torch
-
+def network_inputs(model, flows: list[np.ndarray], Ks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The network's inputs for flows i -> j (H, W, 2) [px] with camera-i intrinsics Ks (3, 3) of the flow's image:
+    flow / focal at the working resolution (E, 2, h, w) float32 and the working intrinsics (E, 3, 3) float32."""
     from methods.transnet.data import flow_normalised, work_intrinsics
 
     work_wh = (int(model.config["work_w"]), int(model.config["work_h"]))
-    out_poses = []
+    fl, kk = [], []
+    for flow, K in zip(flows, Ks):
+        h, w = flow.shape[:2]
+        Kw = work_intrinsics(K, (w, h), work_wh)
+        fl.append(flow_normalised(resize_flow(flow, work_wh), Kw))
+        kk.append(Kw)
+    if not fl:
+        return np.zeros((0, 2, work_wh[1], work_wh[0]), np.float32), np.zeros((0, 3, 3), np.float32)
+    return np.stack(fl).astype(np.float32), np.stack(kk).astype(np.float32)
+
+
+def predict_from_inputs(model, inputs_work: np.ndarray, K_work: np.ndarray, t_scale: float, device: str = "cpu",
+                        batch: int = 64) -> tuple[np.ndarray, np.ndarray | None]:
+    """(i_from_j (E, 4, 4), log_var (E, 2) or None) from `network_inputs`.
+
+    Rotation: the network's matrix projected to SO(3) (SVD); translation: network output x t_scale, in median-depth
+    units of camera i. log_var: the uncertainty head's log expected squared rotation / translation-direction error
+    [rad^2], None for a checkpoint without it.
+    """
+    import torch
+
+    poses, log_vars = [], []
     with torch.no_grad():
-        for s in range(0, len(flows), batch):
-            fl, kk = [], []
-            for flow, K in zip(flows[s:s + batch], Ks[s:s + batch]):
-                h, w = flow.shape[:2]
-                Kw = work_intrinsics(K, (w, h), work_wh)
-                fl.append(flow_normalised(resize_flow(flow, work_wh), Kw))
-                kk.append(Kw)
-            out = model(torch.from_numpy(np.stack(fl).astype(np.float32)).to(device),
-                        torch.from_numpy(np.stack(kk).astype(np.float32)).to(device))
+        for s in range(0, len(inputs_work), batch):
+            out = model(torch.from_numpy(inputs_work[s:s + batch]).to(device),
+                        torch.from_numpy(K_work[s:s + batch]).to(device))
             R = project_rotation(out["R"].double().cpu().numpy())
             t = out["t"].double().cpu().numpy() * t_scale
-            out_poses.append(make_pose(R, t))
-    return np.concatenate(out_poses) if out_poses else np.zeros((0, 4, 4))
+            poses.append(make_pose(R, t))
+            if "log_var" in out:
+                log_vars.append(out["log_var"].double().cpu().numpy())
+    if not poses:
+        return np.zeros((0, 4, 4)), None
+    return np.concatenate(poses), (np.concatenate(log_vars) if log_vars else None)
+
+
+def predict_relative_poses(model, t_scale: float, flows: list[np.ndarray], Ks: list[np.ndarray],
+                           device: str = "cpu", batch: int = 64) -> np.ndarray:
+    """i_from_j (E, 4, 4) for flows i -> j (H, W, 2) [px] with camera-i intrinsics Ks (3, 3) of the flow's image
+    (`network_inputs`, then `predict_from_inputs`)."""
+    inp, kw = network_inputs(model, flows, Ks)
+    return predict_from_inputs(model, inp, kw, t_scale, device, batch)[0]
 
 
 @dataclass(frozen=True)
@@ -83,6 +111,11 @@ class TransNetOptions(ChainOptions):
     # the net is tiny, and on a loaded machine two OpenMP threads made it 40x slower (82 vs 1.9 ms per pair) than one
     torch_threads: int = option(1, "torch CPU threads during inference, restored afterwards (0: leave torch's)",
                                 minimum=0)
+    adapt: bool = option(False, "adapt the network to the scene first: fine-tune a copy on the scene's own flows with "
+                         "an epipolar-consistency loss, no reference needed (methods/transnet/adapt.py)")
+    adapt_steps: int = option(60, "adapt: Adam steps on all the run's pairs at once", minimum=1)
+    adapt_prior: float = option(0.05, "adapt: weight of the pull towards the unadapted prediction (holds the "
+                                "translation length, which the epipolar loss cannot see)", minimum=0.0)
 
 
 class TransNet(Method):
@@ -130,10 +163,25 @@ class TransNet(Method):
         t_scale = float(ckpt["train_config"]["t_scale"])
         direction_only = ckpt["train_config"].get("trans_loss") == "direction"
         per_pair = {}
+        adapt_stats: dict = {"adapt": bool(opts.adapt)}
 
         def estimate(pairs, flows) -> PairEstimate:
+            inp, kw = network_inputs(model, flows, [inputs.K[i] for i, _ in pairs])
+            net = model
+            if opts.adapt:
+                from methods.transnet.adapt import adapt_to_scene
+
+                with timer("adapt"):
+                    res = adapt_to_scene(model, inp, kw, flows, np.stack([inputs.K[i] for i, _ in pairs]),
+                                         np.stack([inputs.K[j] for _, j in pairs]),
+                                         {"steps": opts.adapt_steps, "prior_weight": opts.adapt_prior}, self.device)
+                net = res.model
+                adapt_stats.update({"adapt_steps": res.steps, "adapt_loss_before": res.loss_before,
+                                    "adapt_loss_after": res.loss_after,
+                                    "adapt_epipolar_px_before": res.epipolar_px_before,
+                                    "adapt_epipolar_px_after": res.epipolar_px_after})
             t0, c0 = time.perf_counter(), time.process_time()
-            rel = predict_relative_poses(model, t_scale, flows, [inputs.K[i] for i, _ in pairs], self.device)
+            rel, log_var = predict_from_inputs(net, inp, kw, t_scale, self.device)
             per_pair["ms"] = 1000.0 * (time.perf_counter() - t0) / max(1, len(pairs))
             # CPU time of this process (all its threads): less inflated than wall time on a shared machine
             per_pair["cpu_ms"] = 1000.0 * (time.process_time() - c0) / max(1, len(pairs))
@@ -145,10 +193,14 @@ class TransNet(Method):
             elif scale_mode == "first_pair":
                 first = next(e for e, (i, j) in enumerate(pairs) if (i, j) == (0, 1))
                 rel[:, :3, 3] *= inputs.reference.baseline() / max(float(norms[first, 0]), 1e-12)
-            stats = {}
+            stats = dict(adapt_stats)
+            if log_var is not None:
+                stats["pred_rot_sigma_deg_median"] = float(np.degrees(np.sqrt(np.exp(np.median(log_var[:, 0])))))
+                stats["pred_tdir_sigma_deg_median"] = float(np.degrees(np.sqrt(np.exp(np.median(log_var[:, 1])))))
             if scale_mode == "chain":
-                rel, stats = depth_consistent_scale(pairs, flows, rel, inputs.K)
-            return PairEstimate(rel, np.ones(len(pairs)), stats)
+                rel, scale_stats = depth_consistent_scale(pairs, flows, rel, inputs.K)
+                stats.update(scale_stats)
+            return PairEstimate(rel, np.ones(len(pairs)), stats, log_var=log_var)
 
         threads_before = torch.get_num_threads()
         if opts.torch_threads > 0 and self.device == "cpu":
