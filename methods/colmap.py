@@ -229,7 +229,8 @@ class _ColmapBase(Method):
             result.time_s = dict(timer.times)
             return result
         recon = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
-        result = self._result_from_reconstruction(recon, index_of, inputs.K, workspace / "model_text")
+        result = self._result_from_reconstruction(recon, index_of, inputs.K, workspace / "model_text",
+                                                  inputs.image_names)
         result.stats["n_models"] = len(models)
         result.stats["n_matched_pairs"] = len(pairs)
         result.stats["n_verified_pairs"] = int(n_pairs)
@@ -237,7 +238,7 @@ class _ColmapBase(Method):
         return result
 
     def _result_from_reconstruction(self, recon, index_of: dict[str, int], K_scene: np.ndarray,
-                                    model_dir: Path) -> MethodResult:
+                                    model_dir: Path, scene_names: list[str] | None = None) -> MethodResult:
         n = len(K_scene)
         world_from_cam = np.full((n, 4, 4), np.nan)
         registered = np.zeros(n, bool)
@@ -263,7 +264,7 @@ class _ColmapBase(Method):
             "n_cameras": int(recon.num_cameras()),
         }
         return MethodResult(world_from_cam, registered, K=K, points=points, point_colors=colors, tracks=tracks,
-                            stats=stats, artifacts=self._model_files(recon, model_dir))
+                            stats=stats, artifacts=self._model_files(recon, model_dir, index_of, scene_names))
 
     @staticmethod
     def _tracks(recon, pts: list, index_of: dict[str, int]) -> np.ndarray:
@@ -282,10 +283,17 @@ class _ColmapBase(Method):
         return np.array(rows, dtype=np.float64).reshape(-1, 4)
 
     @staticmethod
-    def _model_files(recon, folder: Path) -> dict[str, bytes]:
+    def _model_files(recon, folder: Path, index_of: dict[str, int] | None = None,
+                     scene_names: list[str] | None = None) -> dict[str, bytes]:
         """COLMAP's own model as text ({"colmap_model/cameras.txt": bytes, images.txt, points3D.txt and whatever
         else Reconstruction.write_text writes, e.g. rigs.txt and frames.txt}): COLMAP's pixel convention, images
-        named by scene index (00000.png is the scene's image 0). Written through `folder` (inside the workspace)."""
+        under the scene's own names, so `harness score --format colmap` and other tools match them to the scene's
+        images (index names 00000.png, the workspace's, where the scene's names are not unique plain file names).
+        Written through `folder` (inside the workspace); renames the images of `recon`, so it is called last."""
+        if index_of is not None and scene_names is not None and _usable_names(scene_names):
+            for image in recon.images.values():
+                if image.name in index_of:
+                    image.name = scene_names[index_of[image.name]]
         folder.mkdir()
         recon.write_text(str(folder))
         return {f"colmap_model/{p.name}": p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
@@ -362,3 +370,10 @@ class ColmapGlobal(_ColmapBase):
         m.bundle_adjustment.ceres.use_gpu = False
         m.bundle_adjustment.ceres.solver_options.num_threads = threads
         return pycolmap.global_mapping(db_path, image_dir, out_dir, options=opts)
+
+
+def _usable_names(names: list[str]) -> bool:
+    """Names COLMAP's text format can hold and match back: unique, non-empty, no whitespace or path separators
+    (images.txt is whitespace-separated)."""
+    return len(set(names)) == len(names) and all(nm and not any(c.isspace() for c in nm) and "/" not in nm
+                                                 and "\\" not in nm for nm in names)

@@ -136,6 +136,11 @@ def test_tracks_reproject_and_model_files_are_kept(cls, synthetic_scene):
             (Path(folder) / Path(name).name).write_bytes(data)
         model = pycolmap.Reconstruction(folder)
     assert model.num_points3D() == len(result.points) and model.num_reg_images() == result.registered.sum()
+    # images under the scene's names, each at its scene index's pose (the workspace's 00000.png names stay inside)
+    for image in model.images.values():
+        i = synthetic_scene.image_names.index(image.name)
+        centre = image.projection_center()
+        assert np.allclose(centre, result.world_from_cam[i][:3, 3], atol=1e-6)
 
 
 def test_selected_pairs_are_the_ones_matched(synthetic_scene):

@@ -261,10 +261,8 @@ def test_colmap_model_of_a_fern_run_written_by_pycolmap_scores_the_same(tmp_path
         models.update(kept=next(Path(run["files"]).rglob("images.txt")).parent)
     for label, source in models.items():
         model = pycolmap.Reconstruction(str(source))
-        for image in model.images.values():
-            # the kept model names images by scene index (00000.png is image 0): give them the scene's names
-            if image.name not in names and re.fullmatch(r"\d+\.png", image.name):
-                image.name = names[int(image.name.split(".")[0])]
+        # both models name their images as the scene does, so any tool matches them back
+        assert {image.name for image in model.images.values()} <= set(names), label
         written = tmp_path / f"pycolmap-{label}"
         written.mkdir()
         model.write(str(written))
