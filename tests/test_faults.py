@@ -67,6 +67,17 @@ def test_signal_during_the_method_writes_an_interrupted_run(toy, tmp_path, fault
     _assert_no_orphans(tmp_path)
 
 
+def test_an_ignored_hangup_stays_ignored(toy, tmp_path, monkeypatch):
+    """`nohup harness run ...`: SIGHUP was ignored before the run, so a hangup does not end it."""
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        res = runner.run(_req(tmp_path, overrides={"fault": "sighup"}))
+    finally:
+        signal.signal(signal.SIGHUP, previous)
+    assert res["status"] == "ok"
+    _assert_no_orphans(tmp_path)
+
+
 def test_signal_during_loading_writes_nothing(toy, tmp_path, monkeypatch):
     real = registry.load_scene_resolved
 

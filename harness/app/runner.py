@@ -259,8 +259,13 @@ def _prepare_init(req: RunRequest, method_cls: type[Method], options: Options, d
 
 
 @contextmanager
-def _signals_as_interrupts():
-    """SIGTERM and SIGHUP raise RunInterrupted like Ctrl-C does (main thread only; elsewhere a no-op)."""
+def signals_as_interrupts():
+    """SIGTERM and SIGHUP raise RunInterrupted like Ctrl-C does (main thread only; elsewhere a no-op).
+
+    A signal ignored when we got here stays ignored: `nohup harness bench ...` set SIGHUP to SIG_IGN so that the
+    bench outlives the terminal, and a non-interactive shell starts background jobs with SIGINT ignored (Python then
+    raises no KeyboardInterrupt either); taking those over would undo what the user asked for.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -270,6 +275,8 @@ def _signals_as_interrupts():
 
     previous = {}
     for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) is signal.SIG_IGN:
+            continue
         previous[sig] = signal.signal(sig, handler)
     try:
         yield
@@ -307,7 +314,7 @@ def run(req: RunRequest | Prepared) -> dict:
     """
     prepared = req if isinstance(req, Prepared) else prepare(req)
     req = prepared.req
-    with _signals_as_interrupts():
+    with signals_as_interrupts():
         try:
             return _run(prepared)
         except KeyboardInterrupt as exc:

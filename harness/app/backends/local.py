@@ -15,10 +15,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
-import signal
-import threading
 from collections import Counter, deque
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -57,24 +54,6 @@ class _Worker:
     conn: object = None
     run: PlannedRun | None = None
     attempts: Counter = field(default_factory=Counter)
-
-
-@contextmanager
-def _terminations_as_interrupts():
-    """SIGTERM and SIGHUP raise KeyboardInterrupt in the driver, so the workers are told and nothing is orphaned."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise runner.RunInterrupted(signum)
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
 
 
 class LocalBackend:
@@ -116,7 +95,7 @@ class LocalBackend:
     def run(self, runs: list[PlannedRun], bench_dir: Path, on_result: Callable[[PlannedRun, dict], None]) -> None:
         """Run `runs` (their files go to their request's out_dir, the bench folder); `on_result(run, result)` as
         each ends, exactly once per run."""
-        with _terminations_as_interrupts():
+        with runner.signals_as_interrupts():
             if self.jobs == 1 or len(runs) == 1:
                 for run in runs:
                     on_result(run, execute_run(run))
