@@ -93,6 +93,9 @@ import numpy as np
 
 APPLICATION_ID = "pose-harness"
 JPEG_QUALITY = 85
+# the longest a flush of the recording may take (a healthy local disk needs well under a second for a run's few MB;
+# a full disk can leave Rerun's file sink unacknowledging, and an unlimited flush then hangs the run for good)
+FLUSH_TIMEOUT_S = 120.0
 # At most this many 2D views per blueprint tab (a 190-pair flow run would otherwise open 190 views).
 MAX_VIEWS_PER_TAB = 24
 # Frustum depth as a fraction of the RMS spread of the camera centres: visible, not overlapping.
@@ -469,19 +472,23 @@ class Recorder:
         return self._stream is not None
 
     def flush(self) -> None:
-        """Block until everything logged so far is in the file (readable without close, no footer yet)."""
+        """Block until everything logged so far is in the file (readable without close, no footer yet); RuntimeError
+        after FLUSH_TIMEOUT_S."""
         if self._stream is not None:
-            self._stream.flush()
+            self._stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
 
     def close(self) -> None:
-        """Send the final blueprint, flush, write the footer and release the file. Idempotent."""
+        """Send the final blueprint, flush, write the footer and release the file. Idempotent.
+
+        Raises RuntimeError when the flush fails or does not finish within FLUSH_TIMEOUT_S (a full disk: Rerun's
+        file sink can stop acknowledging, and a flush without a limit then waits forever)."""
         if self._stream is None:
             return
         stream, self._stream = self._stream, None
         try:
             if self._blueprint:
                 self._send_blueprint(stream)
-            stream.flush()
+            stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
         finally:
             # disconnect() finalises file sinks (writes the RRD footer) and closes the file.
             stream.disconnect()
