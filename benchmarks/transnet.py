@@ -1,6 +1,6 @@
 """Benchmark of transnet and flow-essential (prints tables; not a test).
 
-    .venv/bin/python benchmarks/transnet.py [--sections protocol,synthetic,fern] [--checkpoint PATH] [--adapt]
+    .venv/bin/python benchmarks/transnet.py [--sections protocol,synthetic,real,fern] [--checkpoint PATH] [--adapt]
                                             [--seeds 0,1] [--views 20] [--size 320x240] [--json OUT]
 
 0. The generalisation protocol (`protocol`): per-pair relative-pose errors of consecutive pairs on families of
@@ -13,7 +13,10 @@
    chain=sequential/graph: ATE (Sim(3)-aligned, relative to the trajectory spread), per-pair relative rotation error
    and translation-direction error and flow EPE (from the runner's probe, harness.app.evaluation.RunProbe, as in a
    `harness run`), and network time per pair (CPU, excluding flow).
-2. fern (if the data root has it): the seed's validation metrics (methods/transnet/seed_metrics.py) for transnet,
+2. Real trajectories (`real`): fern, fountain-P11 and templeSparseRing (those the data root has), both methods x
+   chain=sequential/graph as `harness run` runs them (default options; with --adapt also transnet adapt=true):
+   ate_rel, rotation error and AUC@5 of the relative rotations over all pairs (harness.core.metrics.evaluate_poses).
+3. fern (if the data root has it): the seed's validation metrics (methods/transnet/seed_metrics.py) for transnet,
    flow-essential and the do-nothing baseline (identity rotation, zero translation).
 Timings on a shared CPU are inflated; compare them only side by side.
 """
@@ -237,6 +240,72 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
     return rows
 
 
+REAL_SCENES = ("fern", "fountain-P11", "templeSparseRing")
+
+
+def real_trajectories(checkpoint: str, methods: tuple[str, ...] = ("transnet", "flow-essential"),
+                      adapt: bool = False, scenes: tuple[str, ...] = REAL_SCENES, extra: dict | None = None) -> list[dict]:
+    """One row per (real scene, method, chain): the trajectory metrics of a default run (what `harness run --method M
+    --dataset S --set chain=C` prints), plus consecutive-pair errors from the run's probe. Scenes the data root does
+    not have are skipped, and said so. extra: method options for every run (on top of the default preset)."""
+    from harness.app.evaluation import RunProbe
+    from harness.app.registry import load_scene
+    from harness.core.errors import HarnessError
+    from harness.core.method import run_on_scene
+    from harness.core.metrics import evaluate_poses
+    from harness.core.recorder import NullRecorder
+    from methods.flow.essential import FlowEssential
+    from methods.transnet.method import TransNet
+
+    extra_all = extra
+    variants = []
+    if "transnet" in methods:
+        variants.append(("transnet", TransNet, {}))
+        if adapt:
+            variants.append(("transnet+adapt", TransNet, {"adapt": True}))
+    if "flow-essential" in methods:
+        variants.append(("flow-essential", FlowEssential, {}))
+    rows = []
+    for name in scenes:
+        try:
+            scene = load_scene(name)
+        except HarnessError as exc:
+            print(f"real: {name} skipped: {exc}", flush=True)
+            continue
+        for label, cls, extra in variants:
+            for chain in ("sequential", "graph"):
+                options = {"chain": chain, **(extra_all or {}), **extra}
+                if cls is TransNet and checkpoint:
+                    options["checkpoint"] = checkpoint
+                _, reference = scene.split()
+                probe = RunProbe(reference, scene.K, [scene.image_size(k) for k in range(scene.n_images)],
+                                 NullRecorder(label))
+                t0 = time.perf_counter()
+                res = run_on_scene(cls.create("default", **options), scene, probe=probe)
+                evaluation = probe.summary()
+                m = evaluate_poses(res.world_from_cam, scene.world_from_cam, res.registered)
+                rows.append({"scene": name, "method": label, "chain": chain, "ate_rel": m["ate_rel"],
+                             "rot_err_deg": m["rot_err_deg"], "auc_rot_5": m["auc_rot_5"],
+                             "pair_rot_deg": evaluation.get("pair_rot_err_deg_median_consecutive"),
+                             "pair_tdir_deg": evaluation.get("pair_tdir_err_deg_median_consecutive"),
+                             "n_pairs": res.stats.get("n_pairs"), "n_dropped": res.stats.get("n_pairs_dropped_support"),
+                             "n_gated": res.stats.get("n_pairs_gated"), "edge_weights": res.stats.get("edge_weights"),
+                             "adapt": res.stats.get("adapt"), "time_s": time.perf_counter() - t0})
+                print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def print_real(rows: list[dict], checkpoint_label: str) -> None:
+    print(f"\nreal trajectories, checkpoint {checkpoint_label}")
+    print("| scene | method | chain | ate_rel | rot err ° | AUC@5 | pair rot ° | pair t-dir ° | dropped / gated |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        f = lambda v, p: "-" if v is None else f"{v:.{p}f}"  # noqa: E731
+        print(f"| {r['scene']} | {r['method']} | {r['chain']} | {f(r['ate_rel'], 4)} | {f(r['rot_err_deg'], 2)} | "
+              f"{f(r['auc_rot_5'], 3)} | {f(r['pair_rot_deg'], 2)} | {f(r['pair_tdir_deg'], 1)} | "
+              f"{r['n_dropped']} / {r['n_gated']} |")
+
+
 def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
     from harness.app.registry import load_scene
     from harness.core.errors import HarnessError
@@ -317,10 +386,11 @@ def summarise(rows: list[dict]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sections", default="protocol,synthetic,fern",
-                    help="comma-separated: protocol, synthetic (chains on held-out sequences), fern (seed metrics)")
+    ap.add_argument("--sections", default="protocol,synthetic,real,fern",
+                    help="comma-separated: protocol, synthetic (chains on held-out sequences), real (trajectories on "
+                         "the real scenes), fern (seed metrics)")
     ap.add_argument("--families", default=",".join(PROTOCOL_FAMILIES), help="protocol families")
-    ap.add_argument("--adapt", action="store_true", help="protocol: also transnet adapted to each scene")
+    ap.add_argument("--adapt", action="store_true", help="protocol, real: also transnet adapted to each scene")
     ap.add_argument("--checkpoint", default="")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--views", type=int, default=20)
@@ -332,7 +402,7 @@ def main() -> None:
     args = ap.parse_args()
     t0 = time.perf_counter()
     sections = {s.strip() for s in args.sections.split(",") if s.strip()}
-    unknown = sections - {"protocol", "synthetic", "fern"}
+    unknown = sections - {"protocol", "synthetic", "real", "fern"}
     if unknown:
         ap.error(f"unknown sections {', '.join(sorted(unknown))}")
     size = tuple(int(x) for x in args.size.split("x"))
@@ -345,11 +415,16 @@ def main() -> None:
         tuple(args.methods.split(",")), json.loads(args.config))
     if rows:
         summarise(rows)
+    real = []
+    if "real" in sections:
+        real = real_trajectories(args.checkpoint, tuple(args.methods.split(",")), args.adapt,
+                                 extra=json.loads(args.config))
+        print_real(real, args.checkpoint or "default.pt")
     fern = fern_seed_metrics(args.checkpoint) if "fern" in sections else []
     print(f"bench took {time.perf_counter() - t0:.0f} s (shared CPU)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"protocol": proto, "synthetic": rows, "fern": fern}, f, indent=1)
+            json.dump({"protocol": proto, "synthetic": rows, "real": real, "fern": fern}, f, indent=1)
 
 
 if __name__ == "__main__":
