@@ -464,6 +464,11 @@ def test_adaptation_fits_the_scenes_epipolar_geometry(tiny_scene):
     off = run_on_scene(TransNet.create("test", flow_max_side=96), scene)
     assert on.stats["adapt"] is True and on.stats["adapt_steps"] == 5 and "adapt" in on.time_s
     assert off.stats["adapt"] is False and "adapt_steps" not in off.stats
+    # graph: it adapts only on the pairs the graph keeps (consecutive ones and those passing the edge check)
+    graph = TransNet.create("test", adapt=True, adapt_steps=5, flow_max_side=96, window=2, loops=0)
+    graph.edge_check = lambda pairs, flows, K, estimate: np.zeros(len(pairs))
+    res = run_on_scene(graph, scene)
+    assert res.stats["adapt_pairs"] == scene.n_images - 1 < res.stats["n_pairs"]
 
 
 def _noisy_estimator(scene, rng, sigma_rot_deg, sigma_dir_deg, bad=(), claimed_log_var=None):

@@ -25,7 +25,8 @@ predicted variances, inflated by low support, and gates edges that disagree with
 (`edge_weights`, `gate`; methods/flow/chain.py); the support is then also computed for consecutive pairs' weights.
 
 Adaptation (`adapt`, off by default): before predicting, a copy of the network is fine-tuned on the run's own pairs
-with an epipolar-consistency loss on their flows (methods/transnet/adapt.py); it reads no reference. The stats record
+with an epipolar-consistency loss on their flows (methods/transnet/adapt.py); it reads no reference. With chain=graph
+it adapts on the pairs the graph keeps (consecutive ones and those passing the edge check), then predicts them all. The stats record
 whether it ran ("adapt") and the epipolar residual before and after.
 """
 
@@ -172,9 +173,19 @@ class TransNet(Method):
                 from methods.transnet.adapt import adapt_to_scene
 
                 with timer("adapt"):
-                    res = adapt_to_scene(model, inp, kw, flows, np.stack([inputs.K[i] for i, _ in pairs]),
-                                         np.stack([inputs.K[j] for _, j in pairs]),
+                    use = np.ones(len(pairs), bool)
+                    if opts.chain == "graph" and opts.min_support > 0:
+                        # adapt only on the pairs the graph will keep: consecutive ones and those whose flow passes
+                        # the edge check (a failed flow has an epipolar geometry too, a wrong one, and the shared
+                        # weights would learn it; measured on fountain-P11, methods/transnet/README.md)
+                        support = np.asarray(self.edge_check(pairs, flows, inputs.K, None), np.float64)
+                        use = np.array([j == i + 1 for i, j in pairs]) | (support >= opts.min_support)
+                    sel = np.flatnonzero(use)
+                    res = adapt_to_scene(model, inp[sel], kw[sel], [flows[e] for e in sel],
+                                         np.stack([inputs.K[pairs[e][0]] for e in sel]),
+                                         np.stack([inputs.K[pairs[e][1]] for e in sel]),
                                          {"steps": opts.adapt_steps, "prior_weight": opts.adapt_prior}, self.device)
+                    adapt_stats["adapt_pairs"] = int(len(sel))
                 net = res.model
                 adapt_stats.update({"adapt_steps": res.steps, "adapt_loss_before": res.loss_before,
                                     "adapt_loss_after": res.loss_after,
