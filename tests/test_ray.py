@@ -117,10 +117,15 @@ class LoopbackCluster:
 
     def alive_nodes(self) -> int:
         out = subprocess.run([sys.executable, "-c", "import ray, sys; ray.init(address=sys.argv[1], "
-                              "logging_level='ERROR'); print(sum(n['Alive'] for n in ray.nodes()))", self.address],
+                              "logging_level='ERROR'); print('alive_nodes', sum(n['Alive'] for n in ray.nodes()))",
+                              self.address],
                              env={**self.env, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}, capture_output=True,
                              text=True, timeout=60)
-        return int(out.stdout.strip().splitlines()[-1])
+        # Ray's workers print to the driver's stdout too ("raylet has lagging heartbeats ..." on a busy machine)
+        counts = [line.split()[1] for line in out.stdout.splitlines() if line.startswith("alive_nodes ")]
+        if not counts:
+            raise RuntimeError(f"could not count the cluster's nodes:\n{(out.stdout + out.stderr)[-2000:]}")
+        return int(counts[-1])
 
     def wait_for_nodes(self, n: int, timeout: float = 60) -> None:
         deadline = time.time() + timeout

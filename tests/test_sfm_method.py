@@ -236,8 +236,9 @@ def test_sfm_recording_layout(tmp_path):
     assert any(e.startswith("matches/") and e.endswith("/raw") for e in names)
     assert any(e.startswith("matches/") and e.endswith("/ransac") for e in names)
     assert any(e.endswith("init_points_linear") for e in names) and any(e.endswith("init_points_nonlinear") for e in names)
-    cams = [e for e in names if e.startswith("world/sfm/cam_") and e.count("/") == 2]
-    assert len(cams) == 4 and all(rows[e].get("frame", 0) > 0 for e in cams)
+    # the method's own frame (raw/sfm): its cameras as one row per logged estimate (recording.py), at least once per
+    # registration step along `frame` (the initial pair, then each of the other two views)
+    assert rows["raw/sfm/cameras"].get("frame", 0) >= 3 and rows["raw/sfm/points"].get("frame", 0) >= 3
     assert any(e.startswith("metrics/") and "reproj_error_px" in e for e in names)
     assert any(e.startswith("metrics/") and "ba_cost" in e for e in names)
 
