@@ -21,12 +21,12 @@ FeatureExtractionOptions / FeatureMatchingOptions / IncrementalPipelineOptions /
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from harness.core.cpus import available_cpus
 from harness.core.geometry import invert_pose, make_pose
 from harness.core.method import Method, MethodResult, StageTimer
 from harness.core.options import option
@@ -45,7 +45,7 @@ class ColmapFrontEndOptions(PairSelectionOptions):
     max_num_features: int = option(8192, "SIFT features per image", minimum=1)
     max_image_size: int = option(-1, "-1: full resolution; else downscale inside COLMAP (intrinsics follow) [px]",
                                  minimum=-1)
-    num_threads: int = option(-1, "threads for extraction, matching and mapping (-1 or 0: all cores)", minimum=-1)
+    num_threads: int = option(-1, "threads for extraction, matching and mapping (-1 or 0: every core this process may use)", minimum=-1)
     max_ratio: float = option(0.8, "Lowe ratio test", minimum=0.0, maximum=1.0)
     max_error_px: float = option(4.0, "RANSAC threshold of two-view verification [px]", minimum=0.0)
     min_num_inliers: int = option(15, "a verified pair needs this many inliers", minimum=0)
@@ -106,7 +106,7 @@ class _ColmapBase(Method):
         import pycolmap
 
         n = inputs.n_images
-        threads = self.options.num_threads if self.options.num_threads > 0 else (os.cpu_count() or 1)
+        threads = self.options.num_threads if self.options.num_threads > 0 else available_cpus()
         pycolmap.set_random_seed(self.seed)
         # COLMAP logs every step at INFO; keep stderr for warnings unless asked (restored below).
         old_level = pycolmap.logging.minloglevel

@@ -11,6 +11,8 @@ import dataclasses
 import json
 import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,8 @@ from harness.app.tables import load_results, markdown_table, runs_at_once
 from harness.core.errors import HarnessError
 from harness.core.method import Method, MethodResult
 from harness.core.options import Options, option
+
+PROJECT = Path(__file__).resolve().parents[1]
 
 TINY = {"dataset.n_views": "4", "dataset.width": "96", "dataset.height": "72"}
 TINY_ARGS = [a for k, v in TINY.items() for a in ("--set", f"{k}={v}")]
@@ -218,6 +222,16 @@ def test_resume_of_a_folder_without_a_plan(shift, tmp_path):
 
 
 # --- resources -----------------------------------------------------------------------------------------------------
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="affinity masks are Linux's")
+def test_thread_pools_are_sized_by_the_cpus_a_process_may_use():
+    """A process pinned to one core (taskset, a worker's share, a Ray task) sizes sfm's and colmap's pools by it."""
+    code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
+            "from methods.sfm.features import _workers; from harness.core.cpus import available_cpus; "
+            "print(available_cpus(), _workers(0))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PROJECT, timeout=120)
+    assert out.stdout.split() == ["1", "1"], out.stderr
+
 
 def test_thread_limits_hold_and_restore():
     from threadpoolctl import threadpool_info

@@ -9,12 +9,12 @@ image are merged into one keypoint (that is what links pairwise matches into mul
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from harness.core.cpus import available_cpus
 from methods.sfm.epipolar import ransac_fundamental, homography_inlier_ratio
 from methods.sfm.errors import DegenerateError
 from methods.sfm.pnp import normalised_coords
@@ -128,7 +128,7 @@ def match_all_pairs(corr: Correspondences, ratio: float = 0.8, mutual: bool = Tr
 
 
 def _workers(workers: int) -> int:
-    return max(1, workers if workers > 0 else (os.cpu_count() or 1))
+    return max(1, workers if workers > 0 else available_cpus())
 
 
 # --------------------------------------------------------------------------------------------------

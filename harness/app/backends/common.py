@@ -20,6 +20,7 @@ from pathlib import Path
 
 from harness.app import runner
 from harness.core.atomic import atomic_write_json
+from harness.core.cpus import available_cpus
 from harness.core.errors import HarnessError
 
 # The torch methods: the ones that hold a GPU when the device is CUDA (the others run on the CPU whatever --device
@@ -83,10 +84,7 @@ def remove_partial_files(run: PlannedRun, bench_dir: Path) -> None:
 
 def cpu_count() -> int:
     """Cores this process may run on (its affinity mask, which is what a container or `taskset` grants)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+    return available_cpus()
 
 
 @contextmanager
