@@ -233,6 +233,16 @@ def test_thread_pools_are_sized_by_the_cpus_a_process_may_use():
     assert out.stdout.split() == ["1", "1"], out.stderr
 
 
+def test_a_runs_cpu_share_caps_every_core_options():
+    """Inside a bench run's thread limits (Ray pins nothing), "every core" means the run's share."""
+    from harness.core.cpus import available_cpus
+
+    before = os.environ.get("HARNESS_CPUS")
+    with thread_limits(1):
+        assert available_cpus() == 1
+    assert os.environ.get("HARNESS_CPUS") == before
+
+
 def test_thread_limits_hold_and_restore():
     from threadpoolctl import threadpool_info
 

@@ -11,8 +11,13 @@ import os
 
 
 def available_cpus() -> int:
-    """CPUs in this process's affinity mask (Linux), else os.cpu_count(); at least 1."""
+    """CPUs in this process's affinity mask (Linux), else os.cpu_count(), capped by $HARNESS_CPUS when that is a
+    positive integer (a bench sets it to the run's share: Ray does not pin its tasks to cores); at least 1."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        n = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # not Linux
-        return max(1, os.cpu_count() or 1)
+        n = os.cpu_count() or 1
+    share = os.environ.get("HARNESS_CPUS", "").strip()
+    if share.isdigit() and int(share) > 0:
+        n = min(n, int(share))
+    return max(1, n)

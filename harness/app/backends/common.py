@@ -34,7 +34,9 @@ def uses_gpu(method: str) -> bool:
 
 # Read by OpenMP (torch, OpenCV's and numpy's BLAS builds), OpenBLAS, MKL and OpenCV when they start their thread
 # pools: libraries first loaded inside a run start with the run's share.
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+# HARNESS_CPUS: the share that "every core" options (colmap num_threads=-1, sfm threads=0) size themselves by
+# (harness.core.cpus.available_cpus); on Ray, which does not pin tasks to cores, it is what holds them to the share.
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM", "HARNESS_CPUS")
 
 
 @dataclass
@@ -93,8 +95,8 @@ def thread_limits(cpus: int):
 
     Libraries already loaded are limited directly (threadpoolctl for BLAS and OpenMP pools, torch's intra-op
     threads, OpenCV's pool); libraries a method loads during the run read the THREAD_ENV variables when they
-    start. Options a method sets itself (colmap's num_threads=-1, sfm's threads=0 mean "every core") are not
-    changed here: where the local backend pins a worker to its cores (affinity), such threads share those cores.
+    start. Options meaning "every core" (colmap's num_threads=-1, sfm's threads=0) read HARNESS_CPUS, so they
+    take the share too.
     """
     from threadpoolctl import threadpool_limits
 
