@@ -306,12 +306,15 @@ def print_real(rows: list[dict], checkpoint_label: str) -> None:
               f"{r['n_dropped']} / {r['n_gated']} |")
 
 
-def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
+def fern_seed_metrics(checkpoint: str, max_gap: int = 3, adapt: bool = False):
+    """The seed's fern metrics (methods/transnet/seed_metrics.py) per pair set, normalisation and scale; with `adapt`
+    also transnet adapted to fern on each pair set's own flows (methods/transnet/adapt.py, no reference read)."""
     from harness.app.registry import load_scene
     from harness.core.errors import HarnessError
     from methods.flow.dense import dense_flow, flow_config
     from methods.flow.twoview import relative_pose_from_flow
-    from methods.transnet.method import DEFAULT_CHECKPOINT, predict_relative_poses
+    from methods.transnet.adapt import adapt_to_scene
+    from methods.transnet.method import DEFAULT_CHECKPOINT, network_inputs, predict_from_inputs, predict_relative_poses
     from methods.transnet.seed_metrics import (fit_translation_scale, nerf_llff_normalised_poses, seed_losses,
                                                seed_normalised_poses, seed_pair_targets)
     from methods.transnet.train import load_checkpoint
@@ -338,10 +341,16 @@ def fern_seed_metrics(checkpoint: str, max_gap: int = 3):
         pred_tn = predict_relative_poses(model, t_scale, flows, [scene.K[i] for i, _ in pairs])
         pred_fe = np.stack([relative_pose_from_flow(f, scene.K[i], scene.K[j], scale="depth")[0]
                             for f, (i, j) in zip(flows, pairs)])
+        predictions = {"transnet": pred_tn, "flow-essential": pred_fe}
+        if adapt:
+            inp, kw = network_inputs(model, flows, [scene.K[i] for i, _ in pairs])
+            adapted = adapt_to_scene(model, inp, kw, flows, np.stack([scene.K[i] for i, _ in pairs]),
+                                     np.stack([scene.K[j] for _, j in pairs])).model
+            predictions["transnet+adapt"] = predict_from_inputs(adapted, inp, kw, t_scale)[0]
         first = pairs.index((0, 1))
         for norm_name, norm in normalisations.items():
             ref = seed_pair_targets(norm, np.array(pairs))
-            for name, pred in {"transnet": pred_tn, "flow-essential": pred_fe}.items():
+            for name, pred in predictions.items():
                 ok = np.isfinite(pred).reshape(len(pred), -1).all(1)
                 for scale_name in ("first_pair", "oracle_fit"):
                     p = pred.copy()
@@ -390,7 +399,7 @@ def main() -> None:
                     help="comma-separated: protocol, synthetic (chains on held-out sequences), real (trajectories on "
                          "the real scenes), fern (seed metrics)")
     ap.add_argument("--families", default=",".join(PROTOCOL_FAMILIES), help="protocol families")
-    ap.add_argument("--adapt", action="store_true", help="protocol, real: also transnet adapted to each scene")
+    ap.add_argument("--adapt", action="store_true", help="protocol, real, fern: also transnet adapted to each scene")
     ap.add_argument("--checkpoint", default="")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--views", type=int, default=20)
@@ -420,7 +429,7 @@ def main() -> None:
         real = real_trajectories(args.checkpoint, tuple(args.methods.split(",")), args.adapt,
                                  extra=json.loads(args.config))
         print_real(real, args.checkpoint or "default.pt")
-    fern = fern_seed_metrics(args.checkpoint) if "fern" in sections else []
+    fern = fern_seed_metrics(args.checkpoint, adapt=args.adapt) if "fern" in sections else []
     print(f"bench took {time.perf_counter() - t0:.0f} s (shared CPU)")
     if args.json:
         with open(args.json, "w") as f:
