@@ -89,6 +89,10 @@ TRAIN_PRESETS: dict[str, dict] = {
             # degraded 320x240 images: a median EPE of 1-2 px is noisy flow, not a failed one (9 % of the
             # photographic pairs are above 5 px: those failed)
             "max_flow_epe_px": 2.0},
+    # the preset of the checkpoint shipped on 2026-12-14 (commit 769448f): procedural scenes only, clean images, fov
+    # 60, no uncertainty head (its recipe, for comparing; today's code gives other weights from it, see
+    # methods/transnet/README.md)
+    "cpu-v1": {**TRAIN_DEFAULTS, "threads": 1, "train_scenes": 48, "steps": 3000, "uncertainty": False},
     "gpu": {**TRAIN_DEFAULTS, "train_scenes": 80, "scene_width": 256, "scene_height": 192, "steps": 20000,
             "batch": 128, "val_every": 1000, "width": 24},
     # tests: seconds
