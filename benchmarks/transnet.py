@@ -314,7 +314,7 @@ def fern_seed_metrics(checkpoint: str, max_gap: int = 3, adapt: bool = False):
     from methods.flow.dense import dense_flow, flow_config
     from methods.flow.twoview import relative_pose_from_flow
     from methods.transnet.adapt import adapt_to_scene
-    from methods.transnet.method import DEFAULT_CHECKPOINT, network_inputs, predict_from_inputs, predict_relative_poses
+    from methods.transnet.method import DEFAULT_CHECKPOINT, network_inputs, predict_from_inputs
     from methods.transnet.seed_metrics import (fit_translation_scale, nerf_llff_normalised_poses, seed_losses,
                                                seed_normalised_poses, seed_pair_targets)
     from methods.transnet.train import load_checkpoint
@@ -338,12 +338,12 @@ def fern_seed_metrics(checkpoint: str, max_gap: int = 3, adapt: bool = False):
     fcfg = flow_config({})
     for set_name, pairs in pair_sets.items():
         flows = [dense_flow(scene.images[i], scene.images[j], fcfg) for i, j in pairs]
-        pred_tn = predict_relative_poses(model, t_scale, flows, [scene.K[i] for i, _ in pairs])
+        inp, kw = network_inputs(model, flows, [scene.K[i] for i, _ in pairs])
+        pred_tn = predict_from_inputs(model, inp, kw, t_scale)[0]
         pred_fe = np.stack([relative_pose_from_flow(f, scene.K[i], scene.K[j], scale="depth")[0]
                             for f, (i, j) in zip(flows, pairs)])
         predictions = {"transnet": pred_tn, "flow-essential": pred_fe}
         if adapt:
-            inp, kw = network_inputs(model, flows, [scene.K[i] for i, _ in pairs])
             adapted = adapt_to_scene(model, inp, kw, flows, np.stack([scene.K[i] for i, _ in pairs]),
                                      np.stack([scene.K[j] for _, j in pairs])).model
             predictions["transnet+adapt"] = predict_from_inputs(adapted, inp, kw, t_scale)[0]

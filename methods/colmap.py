@@ -45,7 +45,8 @@ class ColmapFrontEndOptions(PairSelectionOptions):
     max_num_features: int = option(8192, "SIFT features per image", minimum=1)
     max_image_size: int = option(-1, "-1: full resolution; else downscale inside COLMAP (intrinsics follow) [px]",
                                  minimum=-1)
-    num_threads: int = option(-1, "threads for extraction, matching and mapping (-1 or 0: every core this process may use)", minimum=-1)
+    num_threads: int = option(-1, "threads for extraction, matching and mapping (-1 or 0: every core this process "
+                              "may use)", minimum=-1)
     max_ratio: float = option(0.8, "Lowe ratio test", minimum=0.0, maximum=1.0)
     max_error_px: float = option(4.0, "RANSAC threshold of two-view verification [px]", minimum=0.0)
     min_num_inliers: int = option(15, "a verified pair needs this many inliers", minimum=0)
@@ -238,7 +239,7 @@ class _ColmapBase(Method):
         return result
 
     def _result_from_reconstruction(self, recon, index_of: dict[str, int], K_scene: np.ndarray,
-                                    model_dir: Path, scene_names: list[str] | None = None) -> MethodResult:
+                                    model_dir: Path, scene_names: list[str]) -> MethodResult:
         n = len(K_scene)
         world_from_cam = np.full((n, 4, 4), np.nan)
         registered = np.zeros(n, bool)
@@ -283,14 +284,13 @@ class _ColmapBase(Method):
         return np.array(rows, dtype=np.float64).reshape(-1, 4)
 
     @staticmethod
-    def _model_files(recon, folder: Path, index_of: dict[str, int] | None = None,
-                     scene_names: list[str] | None = None) -> dict[str, bytes]:
+    def _model_files(recon, folder: Path, index_of: dict[str, int], scene_names: list[str]) -> dict[str, bytes]:
         """COLMAP's own model as text ({"colmap_model/cameras.txt": bytes, images.txt, points3D.txt and whatever
         else Reconstruction.write_text writes, e.g. rigs.txt and frames.txt}): COLMAP's pixel convention, images
         under the scene's own names, so `harness score --format colmap` and other tools match them to the scene's
         images (index names 00000.png, the workspace's, where the scene's names are not unique plain file names).
         Written through `folder` (inside the workspace); renames the images of `recon`, so it is called last."""
-        if index_of is not None and scene_names is not None and _usable_names(scene_names):
+        if _usable_names(scene_names):
             for image in recon.images.values():
                 if image.name in index_of:
                     image.name = scene_names[index_of[image.name]]

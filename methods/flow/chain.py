@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from harness.core.errors import HarnessError
-from harness.core.geometry import invert_pose, rotation_angle
+from harness.core.geometry import invert_pose, rotation_angle, rotation_angle_between
+from harness.core.metrics import translation_direction_error_deg
 from harness.core.method import MethodResult, StageTimer
 from harness.core.options import option
 from harness.core.scene import Inputs
@@ -157,9 +158,6 @@ def chain_consistency_gate(pairs: np.ndarray, rel: np.ndarray, var_rot: np.ndarr
     variance weighted by (|t_k| / |t_span|)^2, plus the steps' rotation variances, which turn later steps). Edges
     spanning a failed consecutive pair (NaN) are not gated. Consecutive edges never are.
     """
-    from harness.core.geometry import rotation_angle_between
-    from harness.core.metrics import translation_direction_error_deg
-
     pairs = np.asarray(pairs, int).reshape(-1, 2)
     out = np.zeros(len(pairs), bool)
     if gate <= 0:

@@ -20,7 +20,6 @@ from pathlib import Path
 
 from harness.app import runner
 from harness.core.atomic import atomic_write_json
-from harness.core.cpus import available_cpus
 from harness.core.errors import HarnessError
 
 # The torch methods: the ones that hold a GPU when the device is CUDA (the others run on the CPU whatever --device
@@ -82,11 +81,6 @@ def remove_partial_files(run: PlannedRun, bench_dir: Path) -> None:
     for ext in ("json", "npz", "rrd"):
         stem.with_name(f"{stem.name}.{ext}").unlink(missing_ok=True)
     shutil.rmtree(stem.with_name(f"{stem.name}.files"), ignore_errors=True)
-
-
-def cpu_count() -> int:
-    """Cores this process may run on (its affinity mask, which is what a container or `taskset` grants)."""
-    return available_cpus()
 
 
 @contextmanager

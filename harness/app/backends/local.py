@@ -22,8 +22,9 @@ from pathlib import Path
 from typing import Callable
 
 from harness.app import runner
-from harness.app.backends.common import (PlannedRun, cpu_count, execute_run, failed_row, remove_partial_files,
+from harness.app.backends.common import (PlannedRun, execute_run, failed_row, remove_partial_files,
                                          uses_gpu)
+from harness.core.cpus import available_cpus
 
 
 def _worker_main(conn, cores: list[int], gpu: int | None) -> None:
@@ -72,10 +73,10 @@ class LocalBackend:
         return None
 
     def describe(self) -> str:
-        return f"local, {self.jobs} at a time, {self.cpus_per_run()} of {cpu_count()} cores each"
+        return f"local, {self.jobs} at a time, {self.cpus_per_run()} of {available_cpus()} cores each"
 
     def cpus_per_run(self) -> int:
-        return max(1, cpu_count() // self.jobs)
+        return max(1, available_cpus() // self.jobs)
 
     def gpus_available(self, device: str) -> int:
         """GPUs a torch run may hold: the CUDA device count when the device resolves to CUDA, else 0."""
