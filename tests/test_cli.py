@@ -209,3 +209,18 @@ def test_compare_rejects_non_results(tmp_path):
     bad = tmp_path / "x.json"
     bad.write_text("{not json")
     one_line_error(invoke(["compare", str(bad)]), str(bad), "not a readable results JSON")
+
+
+def test_a_results_copy_elsewhere_finds_its_recording(tmp_path):
+    """`harness run --json PATH` puts a copy away from the .rrd: view and snapshot follow its "recording"."""
+    from harness.app.commands.view import find_recordings
+
+    rrd = tmp_path / "runs" / "r.rrd"
+    rrd.parent.mkdir()
+    rrd.write_bytes(b"rrd")
+    copy = tmp_path / "copy.json"
+    copy.write_text(json.dumps({"recording": str(rrd)}))
+    assert find_recordings(copy) == [rrd]
+    (tmp_path / "other.json").write_text(json.dumps({"status": "ok"}))  # no recording named
+    with pytest.raises(HarnessError, match="no .rrd recording found"):
+        find_recordings(tmp_path / "other.json")

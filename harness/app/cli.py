@@ -148,21 +148,10 @@ def compare(results) -> None:
     click.echo(markdown_table(load_results(list(results))))
 
 
-def _find_recording(target: Path) -> list[Path]:
-    if target.is_dir():
-        files = sorted(target.rglob("*.rrd"))
-    elif target.suffix == ".rrd":
-        files = [target]
-    else:
-        files = [target.with_suffix(".rrd")]
-    files = [f for f in files if f.is_file()]
-    if not files:
-        raise HarnessError(f"{target}: no .rrd recording found")
-    return files
-
-
 def _open_viewer(path: Path) -> None:
-    files = _find_recording(path)
+    from harness.app.commands.view import find_recordings
+
+    files = find_recordings(path)
     exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
     if not Path(exe).exists() and not shutil.which("rerun"):
         raise HarnessError("the Rerun viewer (`rerun`) is not on PATH; it comes with rerun-sdk")

@@ -32,8 +32,9 @@ WEB_START_TIMEOUT_S = 30.0
 
 
 def find_recordings(target: Path) -> list[Path]:
-    """The .rrd files of `target`: itself (a .rrd), the .rrd beside a results .json, or every .rrd under a folder
-    (sorted). HarnessError when there is none."""
+    """The .rrd files of `target`: itself (a .rrd), the .rrd beside a results .json or, for a copy elsewhere
+    (`harness run --json PATH`), the recording the results name, or every .rrd under a folder (sorted).
+    HarnessError when there is none."""
     target = Path(target)
     if target.is_dir():
         files = sorted(target.rglob("*.rrd"))
@@ -41,10 +42,25 @@ def find_recordings(target: Path) -> list[Path]:
         files = [target]
     else:
         files = [target.with_suffix(".rrd")]
+        named = _named_recording(target) if not files[0].is_file() and target.is_file() else None
+        if named is not None:
+            files.append(named)
     files = [f for f in files if f.is_file()]
     if not files:
         raise HarnessError(f"{target}: no .rrd recording found")
     return files
+
+
+def _named_recording(results_json: Path) -> Path | None:
+    """The "recording" a results JSON names (relative paths from the folder it was run in); None when it is not a
+    results file."""
+    import json
+
+    try:
+        recording = json.loads(results_json.read_text()).get("recording")
+    except (OSError, ValueError, AttributeError):
+        recording = None
+    return Path(recording) if isinstance(recording, str) and recording.endswith(".rrd") else None
 
 
 def rerun_executable() -> str:
