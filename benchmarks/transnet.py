@@ -14,7 +14,8 @@
    and translation-direction error and flow EPE (from the runner's probe, harness.app.evaluation.RunProbe, as in a
    `harness run`), and network time per pair (CPU, excluding flow).
 2. Real trajectories (`real`): fern, fountain-P11 and templeSparseRing (those the data root has), both methods x
-   chain=sequential/graph as `harness run` runs them (default options; with --adapt also transnet adapt=true):
+   chain=sequential/graph as `harness run --set chain=C` runs them ("transnet" is the pre-trained network,
+   adapt=false; with --adapt also transnet adapt=true, transnet's default):
    ate_rel, rotation error and AUC@5 of the relative rotations over all pairs (harness.core.metrics.evaluate_poses).
 3. fern (if the data root has it): the seed's validation metrics (methods/transnet/seed_metrics.py) for transnet,
    flow-essential and the do-nothing baseline (identity rotation, zero translation).
@@ -219,8 +220,10 @@ def synthetic_bench(checkpoint: str, seeds: list[int], n_views: int, size: tuple
                     continue
                 for chain in ("sequential", "graph"):
                     options = {"chain": chain, **(extra or {})}
-                    if name == "transnet" and checkpoint:
-                        options["checkpoint"] = checkpoint
+                    if name == "transnet":
+                        options = {"adapt": False, **options}  # the pre-trained network unless extra says
+                        if checkpoint:
+                            options["checkpoint"] = checkpoint
                     _, reference = scene.split()
                     probe = RunProbe(reference, scene.K, [scene.image_size(k) for k in range(scene.n_images)],
                                      NullRecorder(name))
@@ -260,7 +263,7 @@ def real_trajectories(checkpoint: str, methods: tuple[str, ...] = ("transnet", "
     extra_all = extra
     variants = []
     if "transnet" in methods:
-        variants.append(("transnet", TransNet, {}))
+        variants.append(("transnet", TransNet, {"adapt": False}))  # the pre-trained network as it is
         if adapt:
             variants.append(("transnet+adapt", TransNet, {"adapt": True}))
     if "flow-essential" in methods:

@@ -92,8 +92,8 @@ def _files(folder: Path) -> list[Path]:
 # --- plans ---------------------------------------------------------------------------------------------------------
 
 def test_method_specs_and_scoped_options():
-    assert bench.parse_methods("sfm, barf[tiny],transnet[graph]") == [("sfm", "default"), ("barf", "tiny"),
-                                                                       ("transnet", "graph")]
+    assert bench.parse_methods("sfm, barf[tiny],transnet[seed]") == [("sfm", "default"), ("barf", "tiny"),
+                                                                       ("transnet", "seed")]
     with pytest.raises(HarnessError, match=r"'barf\[tiny' is not NAME or NAME\[PRESET\]"):
         bench.parse_methods("barf[tiny")
     shared, scoped = bench.scope_overrides({"barf.steps": "2000", "dataset.n_views": "4", "seed_pairs": "3",

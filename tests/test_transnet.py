@@ -290,7 +290,8 @@ def test_transnet_reads_only_the_declared_reference(tiny_scene):
     inputs, _ = tiny_scene.split()  # nothing declared
     with pytest.raises(ReferenceNotDeclared):
         TransNet.create(anchor="reference", flow_max_side=96).run(inputs, NullRecorder("transnet"), NullProbe())
-    result = run_on_scene(TransNet.create(scale="first_pair", flow_max_side=96), tiny_scene)
+    # the chain keeps that first step exactly (the graph blends it with the other edges)
+    result = run_on_scene(TransNet.create(scale="first_pair", chain="sequential", flow_max_side=96), tiny_scene)
     ref = tiny_scene.world_from_cam
     step = np.linalg.norm(result.world_from_cam[1, :3, 3] - result.world_from_cam[0, :3, 3])
     assert step == pytest.approx(np.linalg.norm(ref[1, :3, 3] - ref[0, :3, 3]), rel=1e-9)

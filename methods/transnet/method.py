@@ -1,6 +1,6 @@
 """`transnet` method: TransformationNet relative poses from dense flow, chained or by pose graph.
 
-Per pair (i, j) (consecutive ones for chain=sequential, all within `window` for chain=graph): flow i -> j at the flow
+Per pair (i, j) (consecutive ones for chain=sequential, all within `window` for chain=graph, the default): flow i -> j at the flow
 resolution (methods.flow.dense), resized to the network's working resolution, divided by the focal length; the network
 gives i_from_j with a translation in units of t_scale x the median scene depth of camera i.
 
@@ -8,7 +8,8 @@ Scale (`scale`), honestly: flow alone cannot tell metric scale.
   "net" (default): the network's translation magnitude (median-depth units, learned on synthetic scenes) is used as
          is; the chain's scale is then consistent only as far as the median depth stays similar along the sequence.
   "first_pair": one global factor so that the first consecutive step has the length of the reference one (reads
-         the reference baseline between images 0 and 1, i.e. two known poses, not one; declared as "baseline").
+         the reference baseline between images 0 and 1, i.e. two known poses, not one; declared as "baseline");
+         exact with chain=sequential, the graph then blends that step with the other edges.
   "unit": every relative translation is scaled to length 1 (what a direction-only model gives).
   "chain": the network's rotation and translation direction, with lengths from triangulating the flow and linking
          the views' depths (methods.flow.chain.depth_consistent_scale), as flow-essential does.
@@ -24,7 +25,7 @@ With a checkpoint that predicts its own uncertainty (model.py `uncertainty`), th
 predicted variances, inflated by low support, and gates edges that disagree with the chain beyond them
 (`edge_weights`, `gate`; methods/flow/chain.py); the support is then also computed for consecutive pairs' weights.
 
-Adaptation (`adapt`, off by default): before predicting, a copy of the network is fine-tuned on the run's own pairs
+Adaptation (`adapt`, on by default; `--preset pretrained` or `--set adapt=false` turns it off): before predicting, a copy of the network is fine-tuned on the run's own pairs
 with an epipolar-consistency loss on their flows (methods/transnet/adapt.py); it reads no reference. With chain=graph
 it adapts on the pairs the graph keeps (consecutive ones and those passing the edge check), then predicts them all. The stats record
 whether it ran ("adapt") and the epipolar residual before and after.
@@ -106,13 +107,17 @@ def predict_relative_poses(model, t_scale: float, flows: list[np.ndarray], Ks: l
 class TransNetOptions(ChainOptions):
     """transnet's options: the chain's, and the network's."""
 
+    # transnet's defaults are its best measured configuration (methods/transnet/README.md): the pose graph, with the
+    # network adapted to the scene first; `--preset seed` is the seed's pipeline (the pre-trained network, chained)
+    chain: str = option("graph", "sequential: the seed's chaining from one pose; graph: windowed pose graph",
+                        choices=("sequential", "graph"))
     checkpoint: str = option("", "path to a transnet.pt from `harness train transnet`; empty: the shipped default.pt")
     scale: str = option("net", "translation lengths: net, first_pair (reads the reference baseline), unit or chain "
                         "(see the module docstring)", choices=("net", "first_pair", "unit", "chain"))
     # the net is tiny, and on a loaded machine two OpenMP threads made it 40x slower (82 vs 1.9 ms per pair) than one
     torch_threads: int = option(1, "torch CPU threads during inference, restored afterwards (0: leave torch's)",
                                 minimum=0)
-    adapt: bool = option(False, "adapt the network to the scene first: fine-tune a copy on the scene's own flows with "
+    adapt: bool = option(True, "adapt the network to the scene first: fine-tune a copy on the scene's own flows with "
                          "an epipolar-consistency loss, no reference needed (methods/transnet/adapt.py)")
     adapt_steps: int = option(60, "adapt: Adam steps on all the run's pairs at once", minimum=1)
     adapt_prior: float = option(0.05, "adapt: weight of the pull towards the unadapted prediction (holds the "
@@ -124,9 +129,10 @@ class TransNet(Method):
     description = "TransformationNet (seed 000): relative poses from dense flow by a small ResNet; chained or pose graph"
     Options = TransNetOptions
     presets = {
-        "default": {},
-        "graph": {"chain": "graph"},
-        "test": {"chain": "graph", "flow_max_side": 128, "flow_epe": False},  # reduced run for tests
+        "default": {},  # graph, adapted
+        "pretrained": {"adapt": False},  # graph of the pre-trained network's predictions as they are
+        "seed": {"chain": "sequential", "adapt": False},  # the seed's pipeline: the pre-trained network, chained
+        "test": {"chain": "graph", "adapt": False, "flow_max_side": 128, "flow_epe": False},  # reduced run for tests
     }
     min_images = 2
     # The graph's edge check: two-view epipolar support on each pair's flow (see the module docstring).
