@@ -635,3 +635,37 @@ def test_identity_start_in_ndc_lowers_the_rotation_error():
     start = np.degrees(rotation_angle_between(np.repeat(np.eye(3)[None], len(ref), 0), ref))
     end = np.degrees(rotation_angle_between(result.world_from_cam[:, :3, :3], ref))
     assert end[0] == 0.0 and end.mean() < 0.6 * start.mean()
+
+
+class _ScaledBall(_BallField):
+    def __init__(self, factor: float):
+        super().__init__()
+        self.factor = factor
+
+    def forward(self, x: torch.Tensor, alpha: float):
+        sigma, rgb = super().forward(x, alpha)
+        return self.factor * sigma, rgb
+
+
+def test_ndc_density_scale_is_the_unit_of_the_rendering_intervals():
+    # opacity = 1 - exp(-sigma delta): measuring delta in units of near / 16 must render like 16x the density in
+    # near units (the unit the tiny preset's fern runs were tuned at; methods/nerf/method.py ndc_density_scale)
+    n, h, w = 2, 8, 8
+    images = np.full((n, h, w, 3), 0.5, np.float32)
+    K = np.repeat(intrinsics_matrix(10.0, 10.0, 3.5, 3.5)[None], n, 0)
+    poses = np.repeat(np.eye(4)[None], n, 0)
+    renders = {}
+    # density 0.5 inside the ball: far from opaque in near units, so the unit shows in the opacity
+    for scale, factor in ((16.0, 0.01), (1.0, 0.16), (1.0, 0.01)):
+        cfg = Barf.resolve("default", {"n_rays": 64, "n_samples": 16, "grid_resolutions": [4, 8],
+                                       "ndc_density_scale": scale}).to_dict()
+        space = Space("ndc", near=1.0, far=4.0, ref_from_world=torch.eye(4), focal=10.0, width=w, height=h)
+        tr = NerfTrainer(cfg, images, K, poses, np.ones(n, bool), np.ones(n, bool), space, "cpu", 0, False, False,
+                         False)
+        tr.field = _ScaledBall(factor)
+        idx = torch.zeros(h * w, dtype=torch.long)
+        pix = torch.arange(h * w)
+        renders[(scale, factor)] = tr.render_rays(tr.uv[pix], idx, tr.poses(idx), tr.intrinsics(idx), False, 1.0)
+    a, b, unit = renders[(16.0, 0.01)], renders[(1.0, 0.16)], renders[(1.0, 0.01)]
+    assert torch.allclose(a["opacity"], b["opacity"], atol=1e-6) and torch.allclose(a["rgb"], b["rgb"], atol=1e-6)
+    assert a["opacity"].max() > unit["opacity"].max() + 0.2  # and the unit does change what is rendered

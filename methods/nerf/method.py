@@ -89,6 +89,12 @@ class NerfOptions(Options):
     pose_trans_scale: float = option(0.0, "translation step against the rotation step (twist translation = this "
                                      "x the learned parameter; ndc units: near = 1); 0 = auto: 1/16 in ndc, 1 in "
                                      "box", minimum=0.0)
+    # 16 is fern's near depth in its dataset's units, where the tiny preset's identity runs were tuned (1.79 deg);
+    # 01468c6 moved every ndc scene to near = 1 units and so shrank fern's intervals 15x, which the field's
+    # softplus density could not make up for (fern from identity 1.93 -> 7.06 deg, restored to 1.81 by this
+    # factor). The refine presets were tuned in near units (ndc_density_scale = 1).
+    ndc_density_scale: float = option(16.0, "ndc: the volume-rendering intervals (opacity 1 - exp(-sigma delta)) "
+                                      "are measured in units of near / this", minimum=1e-6)
     occupancy: bool = option(False, "skip samples in cells an occupancy grid marks empty (fewer field calls)")
     occupancy_resolution: int = option(64, "occupancy grid cells per side", minimum=2)
     occupancy_threshold: float = option(0.005, "a cell is empty when a sample there would have opacity below "
@@ -483,7 +489,8 @@ _MEDIUM = dict(n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256
 # they lifted psnr_train at the end of the warm-up from 27.3 to 31.6 dB, and the rotation error after the release
 # went 0.13 -> 0.12 deg instead of 0.13 -> 0.62).
 _REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_samples=32, smooth_grad=True, steps=2000,
-               pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5, pose_prior=10.0)
+               pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5, pose_prior=10.0,
+               ndc_density_scale=1.0)
 # refine_rough: a rough init (degrees off, e.g. transnet's chain): 200 px, planes 32..256, a 10x larger pose lr,
 # translation steps as large as rotation steps (near = 1 units), no prior, a short warm-up and coarse-to-fine over
 # the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).

@@ -78,6 +78,9 @@ class NerfTrainer:
         self.blur_sigmas, self.blurred = self._blur_pyramid(images, float(config.get("blur_start", 0.0)))
         self.field = make_field(config["field"], config, seed).to(self.device)
         self.trans_scale = float(config.get("pose_trans_scale", 1.0))
+        # opacity = 1 - exp(-sigma delta) depends on the unit delta is measured in: the field's density activation
+        # and learning rate were tuned at one unit, so ndc measures the intervals in units of near / this
+        self.delta_scale = float(config.get("ndc_density_scale", 1.0)) if space.kind == "ndc" else 1.0
         self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth,
                                      self.trans_scale).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
@@ -212,7 +215,7 @@ class NerfTrainer:
             self.samples_evaluated += flat.shape[0] if keep is None else int(keep.sum())
         sigma = sigma.view(t.shape) * hit[:, None]
         with record_function("nerf.composite"):
-            deltas = sample_deltas(t, t_far, dirs.norm(dim=-1))
+            deltas = sample_deltas(t, t_far, dirs.norm(dim=-1)) * self.delta_scale
             return composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
 
     def _query_field(self, x: torch.Tensor, alpha: float, keep: torch.Tensor | None):
@@ -227,15 +230,16 @@ class NerfTrainer:
         return sigma.index_copy(0, idx, s), rgb.index_copy(0, idx, c)
 
     def _sample_spacing(self, x: torch.Tensor) -> torch.Tensor:
-        """World-space length (P,) of one sample interval at field coordinates x (P, 3): the step the sampler
-        takes there (box: the cube's width over n_samples; ndc: spacing in depth grows as z^2 in inverse depth)."""
+        """Length (P,) of one sample interval at field coordinates x (P, 3) in the rendering's unit (world units x
+        delta_scale, see __init__): the step the sampler takes there (box: the cube's width over n_samples; ndc:
+        spacing in depth grows as z^2 in inverse depth)."""
         S = int(self.cfg["n_samples"])
         sp = self.space
         if sp.kind == "box":
             return torch.full_like(x[:, 0], 2.0 * sp.bound / S)
         z = 2.0 * sp.near / (1.0 - x[:, 2]).clamp_min(1e-6)  # ndc depth d = 1 - 2 near / z
         inv_far = 0.0 if math.isinf(sp.far) else 1.0 / sp.far
-        return z * z * (1.0 / sp.near - inv_far) / S
+        return z * z * (1.0 / sp.near - inv_far) / S * self.delta_scale  # in the rendering's unit
 
     def _update_occupancy(self) -> None:
         """Refresh the occupancy grid every `occupancy_every` steps from `occupancy_start` (fraction) on."""
