@@ -669,3 +669,22 @@ def test_ndc_density_scale_is_the_unit_of_the_rendering_intervals():
     a, b, unit = renders[(16.0, 0.01)], renders[(1.0, 0.16)], renders[(1.0, 0.01)]
     assert torch.allclose(a["opacity"], b["opacity"], atol=1e-6) and torch.allclose(a["rgb"], b["rgb"], atol=1e-6)
     assert a["opacity"].max() > unit["opacity"].max() + 0.2  # and the unit does change what is rendered
+
+
+def test_space_auto_picks_ndc_for_forward_facing_captures_only():
+    from harness.core.geometry import so3_exp
+    from methods.nerf.method import choose_space
+
+    n = 12
+    orbit = orbit_poses(n)  # cameras all around an object
+    assert choose_space("identity", True, np.repeat(np.eye(4)[None], n, 0))[0] == "ndc"  # LLFF bounds
+    assert choose_space("noise", False, orbit)[0] == "box"  # Blender: no bounds
+    assert choose_space("sfm", False, orbit)[0] == "box"
+    forward = np.repeat(np.eye(4)[None], n, 0)
+    for k in range(n):  # a hand-held forward capture: axes within ~10 deg, centres on a small plane
+        forward[k, :3, :3] = so3_exp(np.radians([5.0 * np.sin(k), 5.0 * np.cos(k), 1.0]))
+        forward[k, :3, 3] = [0.1 * np.cos(k), 0.1 * np.sin(k), 0.0]
+    kind, why = choose_space("sfm", False, forward)
+    assert kind == "ndc" and "within" in why
+    half = orbit[: n // 2]  # half an orbit: axes 150 deg apart
+    assert choose_space("transnet", False, half)[0] == "box"

@@ -3,7 +3,8 @@ coarse-to-fine) and `nerf` (poses frozen). One base class; the three differ in t
 
 Initial poses (`init`):
   identity         every camera at the first camera: the world origin looking along +z (BARF's LLFF protocol;
-                   use space=ndc: near = 1 is then the unit of length and far = infinity, ndc_bounds=unbounded)
+                   in ndc, which space=auto picks on LLFF scenes: near = 1 is then the unit of length and far =
+                   infinity, ndc_bounds=unbounded)
   noise            reference @ se3_exp(n), n ~ N(0, init_noise^2 I_6) (BARF's Blender protocol, see poses.py);
                    declares the reference poses
   reference        the scene's reference poses (nerf's default: known poses); declares the reference poses
@@ -50,7 +51,9 @@ class NerfOptions(Options):
                        "results .json whose poses the runner passes in (see methods/nerf/method.py)")
     init_noise: float = option(0.15, "init=noise: standard deviation of the se(3) perturbation (rad / units)",
                                minimum=0.0)
-    space: str = option("box", "field space: box (object-centric) or ndc (forward-facing)", choices=("box", "ndc"))
+    space: str = option("auto", "field space: box (object-centric), ndc (forward-facing) or auto (ndc for a "
+                        "forward-facing capture: LLFF bounds with a dataset-frame init, or initial poses looking "
+                        "within 45 deg of one direction; else box; see choose_space)", choices=("auto", "box", "ndc"))
     bound: float = option(1.5, "box half-size in units where cameras are ~4 from the object centre", minimum=0.01)
     near: float = option(0.0, "ndc: > 0 = this near depth (initial poses' units), 0 = from ndc_bounds", minimum=0.0)
     far: float = option(0.0, "ndc: > 0 = this far depth, 0 = from ndc_bounds", minimum=0.0)
@@ -125,6 +128,32 @@ class NerfOptions(Options):
     num_threads: int = option(1, "> 0: torch.set_num_threads for this run (1 is fastest on a busy 2-core CPU)",
                               minimum=0)
     progress: bool = option(True, "show a progress bar")
+
+
+FORWARD_FACING_DEG = 45.0
+
+
+def choose_space(init: str, has_bounds: bool, world_from_cam: np.ndarray) -> tuple[str, str]:
+    """(box | ndc, why) for space=auto.
+
+    init identity / noise / reference (the dataset's own frame): ndc when the scene carries LLFF near/far bounds (a
+    forward-facing capture in the LLFF layout: BARF's LLFF protocol), else box (Blender, synthetic scenes). An init
+    from another run: ndc when every initial optical axis (world_from_cam (N, 4, 4), the third rotation column) lies
+    within FORWARD_FACING_DEG of their mean direction, else box (orbits and hemispheres spread far wider). NDC needs
+    the scene in front of the first camera; a box around an object suits views from all sides.
+    """
+    if init in ("identity", "noise", "reference"):
+        return ("ndc", "LLFF bounds") if has_bounds else ("box", "no LLFF bounds")
+    axes = world_from_cam[:, :3, 2]
+    axes = axes[np.isfinite(axes).all(1)]
+    mean = axes.sum(0)
+    if len(axes) == 0 or np.linalg.norm(mean) < 1e-9:
+        return "box", "initial optical axes spread over every direction"
+    mean /= np.linalg.norm(mean)
+    spread = float(np.degrees(np.arccos(np.clip(axes @ mean, -1.0, 1.0))).max())
+    if spread <= FORWARD_FACING_DEG:
+        return "ndc", f"initial optical axes within {spread:.0f} deg of their mean"
+    return "box", f"initial optical axes spread {spread:.0f} deg from their mean"
 
 
 def object_frame(world_from_cam: np.ndarray, distance: float = 4.0) -> tuple[np.ndarray, float]:
@@ -230,7 +259,9 @@ class NerfBase(Method):
                 images, K = self._prepare_images(inputs, K_scene)
                 c, s = (np.zeros(3), 1.0)
                 near_far = None
-                if opts.space == "box":
+                kind, why = (opts.space, "as set") if opts.space != "auto" else choose_space(
+                    opts.init, inputs.bounds is not None, init_poses[train])
+                if kind == "box":
                     c, s = object_frame(init_poses[train])
                 else:
                     near, far, source = self._ndc_bounds(inputs, init_poses, train, K_scene, init_points)
@@ -248,7 +279,7 @@ class NerfBase(Method):
                 fixed = np.zeros(n, bool)
                 if opts.fix_first:
                     fixed[np.flatnonzero(train)[0]] = True
-                space = self._space(init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], near_far)
+                space = self._space(kind, init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], near_far)
                 if space.kind == "ndc":
                     from methods.nerf.bounds import ndc_extent
 
@@ -257,13 +288,13 @@ class NerfBase(Method):
                         *near_far)
                     ndc_stats["ndc_extent"] = space.ndc_extent
                 pivot = None
-                if opts.pose_pivot == "object" and opts.space == "box":
+                if opts.pose_pivot == "object" and kind == "box":
                     # depth of the object centre (the normalised origin) along each optical axis
                     pivot = np.einsum("ni,ni->n", -init_norm[:, :3, 3], init_norm[:, :3, 2]).clip(min=0.0)
                 # translation steps: 1/16 of the near depth per radian of rotation step in ndc (with identity on
                 # fern this is what the dataset's units gave, near 15.3: 1.79 deg, against 6.99 deg with 1);
                 # 1 in the box (cameras ~4 from the centre), where lego was tuned
-                trans_scale = opts.pose_trans_scale or (1.0 / 16.0 if opts.space == "ndc" else 1.0)
+                trans_scale = opts.pose_trans_scale or (1.0 / 16.0 if kind == "ndc" else 1.0)
                 config = {**self.config, "pose_trans_scale": trans_scale}
                 trainer = NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, self.seed,
                                       self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
@@ -271,7 +302,8 @@ class NerfBase(Method):
             curve = self._train(trainer, inputs, recorder, probe, train, view, norm_from_world, timer)
             world_from_norm = np.linalg.inv(norm_from_world)
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
-            stats: dict = {"steps": trainer.it, "iters_per_s": curve["iters_per_s"],
+            stats: dict = {"space": kind, "space_reason": why,
+                           "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:
                 stats.update(ndc_stats)
@@ -371,11 +403,13 @@ class NerfBase(Method):
                                    "near=... far=...") from None
         return (near if near > 0 else lo), (far if far > 0 else hi), mode
 
-    def _space(self, ref_world_from_cam: np.ndarray, K: np.ndarray, hw, near_far: tuple[float, float] | None):
-        """The trainer's Space; ndc: near_far in the normalised frame, NDC of the camera ref_world_from_cam."""
+    def _space(self, kind: str, ref_world_from_cam: np.ndarray, K: np.ndarray, hw,
+               near_far: tuple[float, float] | None):
+        """The trainer's Space of `kind` (box | ndc); ndc: near_far in the normalised frame, NDC of the camera
+        ref_world_from_cam."""
         from methods.nerf.trainer import Space
 
-        if self.options.space == "box":
+        if kind == "box":
             return Space("box", bound=self.options.bound)
         ref = torch.as_tensor(invert_pose(ref_world_from_cam), dtype=torch.float32)
         return Space("ndc", near=near_far[0], far=near_far[1], ref_from_world=ref, focal=float(K[0, 0]),
