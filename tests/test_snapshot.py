@@ -93,6 +93,10 @@ def test_sfm_run(viewer, runs_dir, tmp_path):
     h, w = full.shape[:2]
     assert (w, h) == (1920, 1080)
     assert _drawn_fraction(full[int(0.05 * h):int(0.7 * h), : int(0.55 * w)]) > 0.002
+    # a view behind another tab (the images tab sits behind the method's own frame): brought to the front and
+    # captured, the rendered scene's texture and not an empty panel
+    image0 = _image(snap.take_snapshot([js.with_suffix(".rrd")], tmp_path / "image0.png", view="images/0"))
+    assert image0.std() > 10 and image0.shape[0] > 50
 
 
 def test_colmap_run(viewer, runs_dir, tmp_path):

@@ -171,12 +171,39 @@ def _view_id(state: Any, name: str) -> str:
     raise HarnessError(f"--view {name}: no such view in the layout (views: {shown})")
 
 
+def _bring_to_front(viewer: Any, view_id: str) -> None:
+    """Make every tab container above view `view_id` show the branch that holds it: the viewer paints (and so can
+    capture) only the active tab, and a run's layout keeps images, renders, log and config behind the first tab."""
+    current = viewer.get_blueprint()
+    tree = current.blueprint
+    parent = {}
+    for path, archetypes in tree.items():
+        for child in (archetypes.get("ContainerBlueprint") or {}).get("contents", []):
+            parent[child] = path
+    node, changed = f"/view/{view_id}", False
+    while node in parent:
+        container = tree[parent[node]]["ContainerBlueprint"]
+        if container.get("container_kind") == "Tabs" and container.get("active_tab") != node:
+            container["active_tab"] = node
+            changed = True
+        node = parent[node]
+    if changed:
+        viewer.set_blueprint(tree, store_id=current.store_id)
+
+
 def _settled_screenshot(viewer: Any, view_id: str | None, timeout: float = SETTLE_TIMEOUT_S) -> bytes:
     """A screenshot once two in a row are identical (images decoded, notices gone), or the last one at timeout."""
     deadline = time.monotonic() + timeout
     previous = None
     while True:
-        png = viewer.take_screenshot(view_id)
+        try:
+            png = viewer.take_screenshot(view_id)
+        except ConnectionError as exc:
+            # a view just brought to the front (_bring_to_front) is "not found" until the viewer has painted it
+            if view_id is None or "not found" not in str(exc).lower() or time.monotonic() > deadline:
+                raise HarnessError(f"the viewer could not capture view {view_id}: {str(exc).splitlines()[0]}") from None
+            time.sleep(0.5)
+            continue
         digest = hashlib.sha256(png).digest()
         if digest == previous or time.monotonic() > deadline:
             return png
@@ -199,6 +226,8 @@ def take_snapshot(files: list[Path], out: Path, *, view: str | None = None, time
         state = _wait_loaded(viewer)
         _set_time(viewer, state, parsed)
         view_id = _view_id(viewer.get_state(), view) if view else None
+        if view_id is not None:
+            _bring_to_front(viewer, view_id)
         png = _settled_screenshot(viewer, view_id)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
