@@ -45,12 +45,16 @@ from methods.flow.posegraph import chain_poses, pose_graph, window_edges
 from methods.flow.visual import log_flow, log_pair
 
 
+# the `chain` option's text and values, for estimators that give it another default (transnet: graph)
+CHAIN_HELP = "sequential: the seed's chaining from one pose; graph: windowed pose graph"
+CHAIN_CHOICES = ("sequential", "graph")
+
+
 @dataclass(frozen=True)
 class ChainOptions(FlowOptions):
     """Options of the chain / pose graph, shared by the flow methods (their Options subclass this)."""
 
-    chain: str = option("sequential", "sequential: the seed's chaining from one pose; graph: windowed pose graph",
-                        choices=("sequential", "graph"))
+    chain: str = option("sequential", CHAIN_HELP, choices=CHAIN_CHOICES)
     window: int = option(4, "graph: every pair (i, j) with 0 < j - i <= window is an edge", minimum=1)
     # A non-consecutive pair is dropped when its edge check (passed in by the estimator, see the module docstring)
     # gives it a support below this: with the two-view epipolar support, the fraction of its flow correspondences

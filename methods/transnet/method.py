@@ -1,8 +1,8 @@
 """`transnet` method: TransformationNet relative poses from dense flow, chained or by pose graph.
 
-Per pair (i, j) (consecutive ones for chain=sequential, all within `window` for chain=graph, the default): flow i -> j at the flow
-resolution (methods.flow.dense), resized to the network's working resolution, divided by the focal length; the network
-gives i_from_j with a translation in units of t_scale x the median scene depth of camera i.
+Per pair (i, j) (consecutive ones for chain=sequential, all within `window` for chain=graph, the default): flow
+i -> j at the flow resolution (methods.flow.dense), resized to the network's working resolution, divided by the focal
+length; the network gives i_from_j with a translation in units of t_scale x the median scene depth of camera i.
 
 Scale (`scale`), honestly: flow alone cannot tell metric scale.
   "net" (default): the network's translation magnitude (median-depth units, learned on synthetic scenes) is used as
@@ -25,10 +25,11 @@ With a checkpoint that predicts its own uncertainty (model.py `uncertainty`), th
 predicted variances, inflated by low support, and gates edges that disagree with the chain beyond them
 (`edge_weights`, `gate`; methods/flow/chain.py); the support is then also computed for consecutive pairs' weights.
 
-Adaptation (`adapt`, on by default; `--preset pretrained` or `--set adapt=false` turns it off): before predicting, a copy of the network is fine-tuned on the run's own pairs
-with an epipolar-consistency loss on their flows (methods/transnet/adapt.py); it reads no reference. With chain=graph
-it adapts on the pairs the graph keeps (consecutive ones and those passing the edge check), then predicts them all. The stats record
-whether it ran ("adapt") and the epipolar residual before and after.
+Adaptation (`adapt`, on by default; `--preset pretrained` or `--set adapt=false` turns it off): before predicting, a
+copy of the network is fine-tuned on the run's own pairs with an epipolar-consistency loss on their flows
+(methods/transnet/adapt.py); it reads no reference. With chain=graph it adapts on the pairs the graph keeps
+(consecutive ones and those passing the edge check), then predicts them all. The stats record whether it ran
+("adapt") and the epipolar residual before and after.
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ from harness.core.method import Method, MethodResult, StageTimer
 from harness.core.options import option
 from harness.core.probe import NullProbe
 from harness.core.recorder import NullRecorder
-from methods.flow.chain import (ChainOptions, PairEstimate, chain_reference_needs, depth_consistent_scale,
-                                run_flow_chain)
+from methods.flow.chain import (CHAIN_CHOICES, CHAIN_HELP, ChainOptions, PairEstimate, chain_reference_needs,
+                                depth_consistent_scale, run_flow_chain)
 from methods.flow.dense import resize_flow
 from methods.flow.twoview import EpipolarSupportCheck
 
@@ -109,8 +110,7 @@ class TransNetOptions(ChainOptions):
 
     # transnet's defaults are its best measured configuration (methods/transnet/README.md): the pose graph, with the
     # network adapted to the scene first; `--preset seed` is the seed's pipeline (the pre-trained network, chained)
-    chain: str = option("graph", "sequential: the seed's chaining from one pose; graph: windowed pose graph",
-                        choices=("sequential", "graph"))
+    chain: str = option("graph", CHAIN_HELP, choices=CHAIN_CHOICES)
     checkpoint: str = option("", "path to a transnet.pt from `harness train transnet`; empty: the shipped default.pt")
     scale: str = option("net", "translation lengths: net, first_pair (reads the reference baseline), unit or chain "
                         "(see the module docstring)", choices=("net", "first_pair", "unit", "chain"))
