@@ -43,6 +43,12 @@ INIT_BUILTIN = ("identity", "noise", "reference")
 MAX_CAMERA_LOGS = 20
 
 
+# ndc works in units where near = 1; the tiny preset was tuned on fern in its dataset's units, where near is 15.3.
+# Its translation steps (pose_trans_scale, auto) and rendering intervals (ndc_density_scale) are therefore measured in
+# near / NDC_STEP_UNITS, which is about what fern's dataset units were.
+NDC_STEP_UNITS = 16.0
+
+
 @dataclass(frozen=True)
 class NerfOptions(Options):
     """Options of barf / nerfmm / nerf. The defaults are the `tiny` preset (sized for a 2-core CPU)."""
@@ -92,12 +98,11 @@ class NerfOptions(Options):
     pose_trans_scale: float = option(0.0, "translation step against the rotation step (twist translation = this "
                                      "x the learned parameter; ndc units: near = 1); 0 = auto: 1/16 in ndc, 1 in "
                                      "box", minimum=0.0)
-    # 16 is fern's near depth in its dataset's units, where the tiny preset's identity runs were tuned (1.79 deg);
     # 01468c6 moved every ndc scene to near = 1 units and so shrank fern's intervals 15x, which the field's
-    # softplus density could not make up for (fern from identity 1.93 -> 7.06 deg, restored to 1.81 by this
-    # factor). The refine presets were tuned in near units (ndc_density_scale = 1).
-    ndc_density_scale: float = option(16.0, "ndc: the volume-rendering intervals (opacity 1 - exp(-sigma delta)) "
-                                      "are measured in units of near / this", minimum=1e-6)
+    # softplus density could not make up for (fern from identity 1.93 -> 7.06 deg, restored to 1.81 by measuring
+    # them in near / NDC_STEP_UNITS). The refine presets were tuned in near units (ndc_density_scale = 1).
+    ndc_density_scale: float = option(NDC_STEP_UNITS, "ndc: the volume-rendering intervals (opacity 1 - exp(-sigma "
+                                      "delta)) are measured in units of near / this", minimum=1e-6)
     occupancy: bool = option(False, "skip samples in cells an occupancy grid marks empty (fewer field calls)")
     occupancy_resolution: int = option(64, "occupancy grid cells per side", minimum=2)
     occupancy_threshold: float = option(0.005, "a cell is empty when a sample there would have opacity below "
@@ -291,10 +296,10 @@ class NerfBase(Method):
                 if opts.pose_pivot == "object" and kind == "box":
                     # depth of the object centre (the normalised origin) along each optical axis
                     pivot = np.einsum("ni,ni->n", -init_norm[:, :3, 3], init_norm[:, :3, 2]).clip(min=0.0)
-                # translation steps: 1/16 of the near depth per radian of rotation step in ndc (with identity on
+                # translation steps: near / NDC_STEP_UNITS per radian of rotation step in ndc (with identity on
                 # fern this is what the dataset's units gave, near 15.3: 1.79 deg, against 6.99 deg with 1);
                 # 1 in the box (cameras ~4 from the centre), where lego was tuned
-                trans_scale = opts.pose_trans_scale or (1.0 / 16.0 if kind == "ndc" else 1.0)
+                trans_scale = opts.pose_trans_scale or (1.0 / NDC_STEP_UNITS if kind == "ndc" else 1.0)
                 config = {**self.config, "pose_trans_scale": trans_scale}
                 trainer = NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, self.seed,
                                       self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
