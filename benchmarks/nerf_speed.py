@@ -3,11 +3,11 @@ time goes.
 
 Usage: .venv/bin/python benchmarks/nerf_speed.py [--steps 20] [--warmup 30] [--presets tiny,medium,paper]
            [--methods barf] [--threads 1] [--set occupancy=true ...] [--profile]
-One line per (method, preset): it/s and ray-samples/s (rays x samples per ray, what a step renders) over `steps`
-training steps, after `warmup` steps with every band open (an occupancy grid needs a field that has seen the
-images before it can cull anything), and the share of those samples the field evaluated. --profile adds the
-share of each labelled phase of a step (methods/nerf/trainer.py: nerf.sample, encode, decode, composite,
-backward, optimiser, occupancy) from torch.profiler.
+One line per (method, preset): it/s and ray-samples/s (rays x samples per ray, n_samples + n_importance: what a
+step renders with gradients) over `steps` training steps, after `warmup` steps with every band open (an occupancy
+grid needs a field that has seen the images before it can cull anything), and the share of those samples the
+field evaluated. --profile adds the share of each labelled phase of a step (methods/nerf/trainer.py: nerf.sample,
+importance, encode, decode, composite, backward, optimiser, occupancy) from torch.profiler.
 
 Before/after on a shared CPU: run the baseline's code through this same script in the same shell script, e.g.
 `git worktree add /tmp/base <commit>; PYTHONPATH=/tmp/base .venv/bin/python benchmarks/nerf_speed.py ...` right
@@ -23,7 +23,7 @@ import time
 import numpy as np
 import torch
 
-PHASES = ("nerf.sample", "nerf.encode", "nerf.decode", "nerf.composite", "nerf.backward", "nerf.optimiser",
+PHASES = ("nerf.sample", "nerf.importance", "nerf.encode", "nerf.decode", "nerf.composite", "nerf.backward", "nerf.optimiser",
           "nerf.occupancy")
 
 
@@ -92,12 +92,15 @@ def main() -> None:
             dt = time.perf_counter() - t0
             if prof is not None:
                 prof.__exit__(None, None, None)
-            ray_samples = args.steps * int(cfg["n_rays"]) * int(cfg["n_samples"])
+            n_fine = int(cfg.get("n_importance", 0))
+            # the samples rendered with gradients (an importance pass's stratified samples are also rendered,
+            # without gradients, first)
+            ray_samples = args.steps * int(cfg["n_rays"]) * (int(cfg["n_samples"]) + n_fine)
             evaluated = "-"
             if hasattr(tr, "samples_drawn"):
                 evaluated = f"{(tr.samples_evaluated - evald0) / max(tr.samples_drawn - drawn0, 1):.2f}"
             line = (f"{args.label + ' ' if args.label else ''}{name:6s} {preset:12s} {images.shape[2]}x{images.shape[1]} "
-                    f"rays {cfg['n_rays']} x {cfg['n_samples']} {cfg['field']}: {args.steps / dt:6.2f} it/s "
+                    f"rays {cfg['n_rays']} x {cfg['n_samples']}{f'+{n_fine}' if n_fine else ''} {cfg['field']}: {args.steps / dt:6.2f} it/s "
                     f"{ray_samples / dt / 1e3:7.0f} k ray-samples/s, evaluated {evaluated}")
             if prof is not None:
                 line += " | " + phase_shares(prof, dt)

@@ -16,7 +16,8 @@ from harness.core.scene import InitialEstimate, Provenance, Scene
 from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
 from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
 from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
-from methods.nerf.rays import camera_directions, intersect_box, ndc_from_points, pixel_grid, rays_world, stratified_t
+from methods.nerf.rays import (camera_directions, importance_s, intersect_box, ndc_from_points, pixel_grid, rays_world,
+                               stratified_t)
 from methods.nerf.render import composite, sample_deltas
 from methods.nerf.trainer import NerfTrainer, Space
 
@@ -544,6 +545,40 @@ class _BallField(torch.nn.Module):
     def forward(self, x: torch.Tensor, alpha: float):
         inside = (x.norm(dim=-1) < 0.3).float()
         return 50.0 * inside, 0.5 + 0.5 * torch.tanh(x)
+
+
+def test_importance_samples_follow_the_weights():
+    # all weight on the sample of bin 3 of 8: the surface it saw lies between samples 2 and 3, so the weight is
+    # widened to bins 2..4 and every draw but the uniform share's lands in [2/8, 5/8); uniform weights: even
+    w = torch.tensor([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [1.0] * 8])
+    s = importance_s(w, 400, perturb=True, generator=torch.Generator().manual_seed(0))
+    inside = ((s[0] >= 2 / 8) & (s[0] < 5 / 8)).float().mean().item()
+    assert inside > 0.98
+    assert torch.histc(s[1], 8, 0.0, 1.0).tolist() == [50.0] * 8
+    assert bool((s >= 0).all() and (s <= 1).all())
+    # no weight at all (an empty ray): the uniform share spreads the draws over the whole interval
+    s = importance_s(torch.zeros(1, 4), 8, perturb=False)
+    assert torch.allclose(s, (torch.arange(8) + 0.5)[None] / 8)
+
+
+def test_importance_sampling_finds_the_surface_that_stratified_samples_blur():
+    # the same number of samples with gradients (32): 8 stratified + 24 where the first pass saw the ball give
+    # depths far closer to a dense (1024-sample) render than 32 stratified ones
+    tr = _tiny_trainer()
+    tr.field = _BallField()
+    idx = torch.arange(tr.h * tr.w) % tr.n
+    pix = torch.arange(tr.h * tr.w)
+
+    def render(n_samples, n_importance):
+        tr.cfg = {**tr.cfg, "n_samples": n_samples, "n_importance": n_importance}
+        return tr.render_rays(tr.uv[pix], idx, tr.poses(idx), tr.intrinsics(idx), False, 1.0)
+
+    dense, stratified, importance = render(1024, 0), render(32, 0), render(8, 24)
+    hit = dense["opacity"] > 0.5
+    assert int(hit.sum()) >= 10
+    err_stratified = (stratified["depth"] - dense["depth"])[hit].abs().mean()
+    err_importance = (importance["depth"] - dense["depth"])[hit].abs().mean()
+    assert err_importance < 0.3 * err_stratified, (err_importance, err_stratified)
 
 
 def test_occupancy_grid_marks_only_empty_cells_empty():

@@ -85,7 +85,10 @@ class NerfOptions(Options):
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
     steps: int = option(6000, "training iterations", minimum=1)
     n_rays: int = option(2048, "rays per iteration", minimum=1)
-    n_samples: int = option(16, "samples per ray", minimum=1)
+    n_samples: int = option(16, "samples per ray (stratified: one per equal bin of the ray's interval)", minimum=1)
+    n_importance: int = option(0, "> 0: this many more samples per ray drawn where a pass without gradients over "
+                               "the n_samples puts the rendering weight (NeRF's hierarchical sampling, one field)",
+                               minimum=0)
     edge_fraction: float = option(0.5, "share of rays drawn where the image has gradient (the pose signal), rest "
                                   "uniform", minimum=0.0, maximum=1.0)
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)

@@ -59,20 +59,58 @@ def intersect_box(origins: torch.Tensor, dirs: torch.Tensor, bound: float) -> tu
     return t_near, torch.where(hit, t_far, t_near + 1e-3), hit
 
 
+def stratified_s(n_rays: int, n_samples: int, perturb: bool, generator: torch.Generator | None = None,
+                 device=None) -> torch.Tensor:
+    """Positions (R, S) in [0, 1] along the rays' sampling interval: one per equal bin, jittered inside it if
+    `perturb`, else the bins' midpoints."""
+    offsets = torch.rand(n_rays, n_samples, generator=generator, device=device) if perturb else \
+        torch.full((n_rays, n_samples), 0.5, device=device)
+    return (torch.arange(n_samples, device=device, dtype=torch.float32)[None] + offsets) / n_samples
+
+
+def t_from_s(t_near: torch.Tensor, t_far: torch.Tensor, s: torch.Tensor, inverse_depth: bool = False) -> torch.Tensor:
+    """Ray parameters (R, S) of positions s (R, S) in [0, 1] between t_near and t_far (R,): linear in t, or
+    (inverse_depth) linear in 1/t (disparity, for forward-facing scenes; needs t_near > 0)."""
+    if inverse_depth:
+        return 1.0 / (1.0 / t_near[:, None] * (1 - s) + 1.0 / t_far[:, None] * s)
+    return t_near[:, None] + (t_far - t_near)[:, None] * s
+
+
 def stratified_t(t_near: torch.Tensor, t_far: torch.Tensor, n_samples: int, perturb: bool,
                  generator: torch.Generator | None = None, inverse_depth: bool = False) -> torch.Tensor:
     """Sample parameters (R, S) in [t_near, t_far] (R,): one per equal bin, jittered inside it if `perturb`.
 
     inverse_depth: bins equal in 1/t (disparity) instead of t, for forward-facing scenes (needs t_near > 0).
     """
-    R = t_near.shape[0]
-    offsets = torch.rand(R, n_samples, generator=generator, device=t_near.device) if perturb else \
-        torch.full((R, n_samples), 0.5, device=t_near.device)
-    s = (torch.arange(n_samples, device=t_near.device, dtype=torch.float32)[None] + offsets) / n_samples
-    if inverse_depth:
-        inv = 1.0 / t_near[:, None] * (1 - s) + 1.0 / t_far[:, None] * s
-        return 1.0 / inv
-    return t_near[:, None] + (t_far - t_near)[:, None] * s
+    s = stratified_s(t_near.shape[0], n_samples, perturb, generator, t_near.device)
+    return t_from_s(t_near, t_far, s, inverse_depth)
+
+
+def importance_s(weights: torch.Tensor, n_samples: int, perturb: bool,
+                 generator: torch.Generator | None = None, uniform_mix: float = 0.01) -> torch.Tensor:
+    """NeRF's hierarchical sampling in s: positions (R, n) in [0, 1] drawn from the piecewise-constant density
+    whose S equal bins of [0, 1] carry `weights` (R, S) (the rendering weights of samples at those bins).
+
+    A share `uniform_mix` of the mass is spread evenly, so empty rays (all weights ~0) still sample the whole
+    interval and a surface the coarse pass missed can be found. Inverse-CDF sampling with stratified u
+    (jittered if `perturb`, else midpoints), so the n draws also cover the distribution evenly.
+    """
+    R, S = weights.shape
+    w = weights.clamp_min(0.0)
+    # the sample s_i is the first to see a surface that lies anywhere in (s_i-1, s_i]: widen each bin's weight to
+    # its neighbours (mip-NeRF 360's max "blur" of the proposal weights), or the draws land behind the surface
+    pad = torch.nn.functional.pad(w, (1, 1))
+    w = torch.maximum(torch.maximum(pad[:, :-2], pad[:, 1:-1]), pad[:, 2:])
+    total = w.sum(-1, keepdim=True)
+    # a ray with no weight at all samples uniformly (not 1 - uniform_mix of its mass lost)
+    pdf = torch.where(total > 1e-12, w / total.clamp_min(1e-12), torch.full_like(w, 1.0 / S))
+    pdf = (1.0 - uniform_mix) * pdf + uniform_mix / S
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1)  # (R, S + 1), cdf[:, -1] = 1
+    u = stratified_s(R, n_samples, perturb, generator, weights.device).contiguous()
+    bin_ = torch.searchsorted(cdf, u, right=True).clamp(1, S) - 1  # cdf[bin] <= u < cdf[bin + 1]
+    lo = cdf.gather(1, bin_)
+    mass = pdf.gather(1, bin_)
+    return ((bin_.to(u.dtype) + ((u - lo) / mass.clamp_min(1e-12)).clamp(0.0, 1.0)) / S).detach()
 
 
 def ndc_from_points(points_ref: torch.Tensor, focal: float, width: int, height: int, near: float) -> torch.Tensor:

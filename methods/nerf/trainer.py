@@ -8,9 +8,11 @@ spaces:
   sampled uniformly in inverse depth between near and far (far = inf: disparity down to 0).
 
 With `occupancy` on, samples in cells of the field's cube that an occupancy grid (occupancy.py) marks empty are
-never sent to the field (sigma = 0 there). The phases of a step are labelled for torch.profiler (nerf.sample,
-nerf.encode, nerf.decode, nerf.composite, nerf.backward, nerf.optimiser, nerf.occupancy; benchmarks/nerf_speed.py
---profile prints them).
+never sent to the field (sigma = 0 there). With `n_importance` > 0 a ray's samples are refined as NeRF's
+hierarchical sampling does, with the one field: a pass without gradients over the stratified samples, then more
+samples where its rendering weights are (see render_rays). The phases of a step are labelled for torch.profiler
+(nerf.sample, nerf.importance, nerf.encode, nerf.decode, nerf.composite, nerf.backward, nerf.optimiser,
+nerf.occupancy; benchmarks/nerf_speed.py --profile prints them).
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from methods.nerf.encoding import c2f_alpha
 from methods.nerf.field import make_field
 from methods.nerf.occupancy import OccupancyGrid
 from methods.nerf.poses import PoseCorrections
-from methods.nerf.rays import camera_directions, intersect_box, ndc_from_points, pixel_grid, rays_world, stratified_t
+from methods.nerf.rays import (camera_directions, importance_s, intersect_box, ndc_from_points, pixel_grid, rays_world,
+                               stratified_s, t_from_s)
 from methods.nerf.render import composite, sample_deltas
 
 
@@ -182,30 +185,39 @@ class NerfTrainer:
 
     def render_rays(self, uv: torch.Tensor, idx: torch.Tensor, world_from_cam: torch.Tensor,
                     K: torch.Tensor, perturb: bool, alpha: float) -> dict[str, torch.Tensor]:
-        """Render pixels uv (R, 2) of images idx (R,) at poses (R, 4, 4) with intrinsics (R, 3, 3)."""
+        """Render pixels uv (R, 2) of images idx (R,) at poses (R, 4, 4) with intrinsics (R, 3, 3).
+
+        n_samples stratified samples per ray; with n_importance > 0 a pass over them without gradients gives
+        the rendering weights, n_importance more samples are drawn from them (rays.importance_s) and the ray
+        is rendered, with gradients, from all n_samples + n_importance samples in depth order."""
         sp = self.space
         S = int(self.cfg["n_samples"])
+        n_fine = int(self.cfg.get("n_importance", 0))
+        inverse_depth = sp.kind != "box"
         with record_function("nerf.sample"):
             origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
             if sp.kind == "box":
                 t_near, t_far, hit = intersect_box(origins, dirs, sp.bound)
-                t = stratified_t(t_near, t_far, S, perturb, self.gen)
             else:
                 t_near = torch.full_like(origins[:, 0], sp.near)
                 # far = inf (NeRF's NDC: the frustum to infinity): the last interval is opaque, it holds what
                 # lies beyond the last sample
                 t_far = torch.full_like(origins[:, 0], min(sp.far, 1e10))
                 hit = torch.ones_like(t_near, dtype=torch.bool)
-                t = stratified_t(t_near, t_far, S, perturb, self.gen, inverse_depth=True)
-            points = origins[:, None] + t[..., None] * dirs[:, None]  # (R, S, 3)
-            if sp.kind == "box":
-                x = points / sp.bound
-            else:
-                p_ref = points @ sp.ref_from_world[:3, :3].T + sp.ref_from_world[:3, 3]
-                x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
-                if sp.ndc_extent != 1.0:
-                    x = torch.cat([x[..., :2] / sp.ndc_extent, x[..., 2:]], -1)
-            flat = x.reshape(-1, 3)
+            s = stratified_s(len(uv), S, perturb, self.gen, uv.device)
+        if n_fine > 0:
+            with torch.no_grad(), record_function("nerf.importance"):
+                t0 = t_from_s(t_near, t_far, s, inverse_depth)
+                x0 = self._field_coords(origins, dirs, t0).reshape(-1, 3)
+                keep0 = self.occupancy.mask(x0) if self.occupancy_active else None
+                sigma0, rgb0 = self._query_field(x0, alpha, keep0)
+                sigma0 = sigma0.view(t0.shape) * hit[:, None]
+                deltas0 = sample_deltas(t0, t_far, dirs.norm(dim=-1)) * self.delta_scale
+                weights0 = composite(sigma0, rgb0.view(t0.shape + (3,)), deltas0, t0)["weights"]
+                s = torch.sort(torch.cat([s, importance_s(weights0, n_fine, perturb, self.gen)], -1), -1).values
+        with record_function("nerf.sample"):
+            t = t_from_s(t_near, t_far, s, inverse_depth)
+            flat = self._field_coords(origins, dirs, t).reshape(-1, 3)
             keep = None
             if self.occupancy_active:
                 keep = self.occupancy.mask(flat) & hit[:, None].expand(t.shape).reshape(-1)
@@ -217,6 +229,19 @@ class NerfTrainer:
         with record_function("nerf.composite"):
             deltas = sample_deltas(t, t_far, dirs.norm(dim=-1)) * self.delta_scale
             return composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
+
+    def _field_coords(self, origins: torch.Tensor, dirs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Field coordinates (R, S, 3) of the samples at t (R, S) on rays (origins, dirs (R, 3)): the box scaled
+        to [-1, 1]^3, or NDC of the reference camera (x, y divided by ndc_extent)."""
+        sp = self.space
+        points = origins[:, None] + t[..., None] * dirs[:, None]  # (R, S, 3)
+        if sp.kind == "box":
+            return points / sp.bound
+        p_ref = points @ sp.ref_from_world[:3, :3].T + sp.ref_from_world[:3, 3]
+        x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
+        if sp.ndc_extent != 1.0:
+            x = torch.cat([x[..., :2] / sp.ndc_extent, x[..., 2:]], -1)
+        return x
 
     def _query_field(self, x: torch.Tensor, alpha: float, keep: torch.Tensor | None):
         """Field at x (P, 3): sigma (P,), rgb (P, 3); with keep (P,) bool only there (elsewhere sigma = rgb = 0)."""
