@@ -92,7 +92,8 @@ def main() -> None:
             dt = time.perf_counter() - t0
             if prof is not None:
                 prof.__exit__(None, None, None)
-            n_fine = int(cfg.get("n_importance", 0))
+            cfg = tr.cfg  # the rays and samples resolved for the box (trainer.AUTO_SAMPLING)
+            n_fine = int(cfg.get("n_importance") or 0)
             # the samples rendered with gradients (an importance pass's stratified samples are also rendered,
             # without gradients, first)
             ray_samples = args.steps * int(cfg["n_rays"]) * (int(cfg["n_samples"]) + n_fine)

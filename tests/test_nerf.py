@@ -352,10 +352,15 @@ def test_fix_first_pins_the_first_training_camera(monkeypatch):
 
     monkeypatch.setattr(trainer_mod, "NerfTrainer", Spy)
     scene = tiny_scene(n=4)
-    for init, fix in (("noise", False), ("reference", True)):
+    for init, fix in (("noise", "false"), ("reference", "true")):
         run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init, "fix_first": fix}), scene)
     assert seen["noise"].sum() == 0
     assert seen["reference"].tolist() == [True, False, False, False]
+    # auto: every camera free under noise (each carries its own perturbation), the first held otherwise
+    for init in ("noise", "identity"):
+        run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init}), scene)
+    assert seen["noise"].sum() == 0
+    assert seen["identity"].tolist() == [True, False, False, False]
 
 
 def test_recording_has_camera_steps_renders_and_curves(tmp_path):

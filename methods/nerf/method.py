@@ -15,7 +15,7 @@ register are left out and stay unregistered.
 For another method's poses use preset `refine` (good init: field warm-up at frozen poses, small pose lr, prior) or
 `refine_rough` (degrees off: larger lr, coarse-to-fine); with space=ndc the near/far then come from that run's
 points or from flow triangulated with its poses (`ndc_bounds`, bounds.py), never from the reference.
-The first usable camera is held fixed (the gauge; `fix_first`). Results are in the method's own frame (the initial
+The first usable camera is held fixed (the gauge; `fix_first`), except under init=noise. Results are in the method's own frame (the initial
 poses' frame, object-centred and rescaled internally, then mapped back).
 
 Evaluation goes through the probe: BARF's rotation/translation errors of the training cameras at every log step
@@ -84,11 +84,14 @@ class NerfOptions(Options):
     depth: int = option(4, "mlp field only: hidden layers", minimum=1)
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
     steps: int = option(6000, "training iterations", minimum=1)
-    n_rays: int = option(2048, "rays per iteration", minimum=1)
-    n_samples: int = option(16, "samples per ray (stratified: one per equal bin of the ray's interval)", minimum=1)
-    n_importance: int = option(0, "> 0: this many more samples per ray drawn where a pass without gradients over "
-                               "the n_samples puts the rendering weight (NeRF's hierarchical sampling, one field)",
-                               minimum=0)
+    # rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_SAMPLING): 1024 rays x (8
+    # stratified + 24 importance) samples in the box, 2048 x 16 stratified in ndc
+    n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box, 2048 in ndc)", minimum=1)
+    n_samples: int | None = option(None, "stratified samples per ray, one per equal bin of its interval (none: "
+                                   "auto, 8 in the box, 16 in ndc)", minimum=1)
+    n_importance: int | None = option(None, "more samples per ray drawn where a pass without gradients over the "
+                                      "stratified ones puts the rendering weight (NeRF's hierarchical sampling, "
+                                      "one field; 0: off; none: auto, 24 in the box, 0 in ndc)", minimum=0)
     edge_fraction: float = option(0.5, "share of rays drawn where the image has gradient (the pose signal), rest "
                                   "uniform", minimum=0.0, maximum=1.0)
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)
@@ -124,8 +127,10 @@ class NerfOptions(Options):
     white_background: bool = option(True, "composite rays on a white background (Blender scenes)")
     pose_pivot: str = option("camera", "camera: corrections rotate about the camera centre; object: about the "
                              "point it looks at (box space)", choices=("camera", "object"))
-    fix_first: bool = option(True, "hold the first training camera fixed (the gauge). Also for init=noise: on "
-                             "lego (tiny) it gave 2.4 deg against 5.1 deg with every camera free")
+    fix_first: str = option("auto", "hold the first training camera fixed (the gauge): true, false, or auto: "
+                            "free for init=noise (every initial pose carries noise, and a held camera keeps its "
+                            "own), held otherwise (identity: the first camera is the world's origin)",
+                            choices=("auto", "true", "false"))
     holdout_every: int = option(0, "> 0: every k-th image is held out for psnr_test (not registered)", minimum=0)
     n_test_views: int = option(8, "at most this many held-out views are rendered for psnr_test (0: all)",
                                minimum=0)
@@ -285,7 +290,7 @@ class NerfBase(Method):
                 init_norm = norm_from_world @ np.where(np.isfinite(init_poses), init_poses, 0.0)
                 init_norm[:, :3, :3] = np.where(np.isfinite(init_poses[:, :3, :3]), init_poses[:, :3, :3], np.eye(3))
                 fixed = np.zeros(n, bool)
-                if opts.fix_first:
+                if self._hold_first():
                     fixed[np.flatnonzero(train)[0]] = True
                 space = self._space(kind, init_norm[np.flatnonzero(train)[0]], K[0], images.shape[1:3], near_far)
                 if space.kind == "ndc":
@@ -310,7 +315,9 @@ class NerfBase(Method):
             curve = self._train(trainer, inputs, recorder, probe, train, view, norm_from_world, timer)
             world_from_norm = np.linalg.inv(norm_from_world)
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
-            stats: dict = {"space": kind, "space_reason": why,
+            stats: dict = {"space": kind, "space_reason": why, "fix_first": bool(fixed.any()),
+                           # the rays and samples resolved for this space (auto: trainer.AUTO_SAMPLING)
+                           **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance")},
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:
@@ -347,6 +354,14 @@ class NerfBase(Method):
         else:
             imgs, K = list(inputs.images), K_scene.copy()
         return np.stack(imgs).astype(np.float32) / 255.0, K
+
+    def _hold_first(self) -> bool:
+        """fix_first resolved: auto holds the first camera except for init=noise. Under noise the held camera keeps
+        its own perturbation, which the rest then bend towards: on lego (tiny, seed 0) camera 0 ended 4.2 deg off
+        (its noise: 5.6 deg) and the mean translation error was 2.13 x100 against 1.12 with every camera free (the
+        gauge is then fixed by the evaluation's Sim(3) alignment alone, as in BARF)."""
+        mode = self.options.fix_first
+        return mode == "true" or (mode == "auto" and self.options.init != "noise")
 
     def _init_in_dataset_frame(self) -> bool:
         """True when the initial poses are in the dataset's own frame and units (identity, reference, noise),
@@ -517,11 +532,11 @@ class NerfBase(Method):
                 "psnr_per_view": psnrs}
 
 
-# tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px, 2048 rays x 16 samples in the box,
-# tri-planes 16..128, one torch thread); medium: 100 px, more samples and steps; paper: BARF's own scale (MLP
+# tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px, 6000 steps, rays and samples per space as in
+# trainer.AUTO_SAMPLING, tri-planes 16..128, one torch thread); medium: 100 px, more samples and steps; paper: BARF's own scale (MLP
 # field, 400 px, 200k steps, GPU). Presets are partial overrides of NerfOptions' defaults.
-_MEDIUM = dict(n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256], steps=20000, lr_pose=5e-3,
-               lr_pose_end=1e-4, num_threads=0)
+_MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
+               lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
@@ -530,8 +545,8 @@ _MEDIUM = dict(n_rays=4096, n_samples=32, grid_resolutions=[16, 32, 64, 128, 256
 # up to 512 for that resolution; 32 samples and smooth grid gradients (on synthetic-forward from sfm at 200 px
 # they lifted psnr_train at the end of the warm-up from 27.3 to 31.6 dB, and the rotation error after the release
 # went 0.13 -> 0.12 deg instead of 0.13 -> 0.62).
-_REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_samples=32, smooth_grad=True, steps=2000,
-               pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5, pose_prior=10.0,
+_REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_rays=2048, n_samples=32, n_importance=0,
+               smooth_grad=True, steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5, pose_prior=10.0,
                ndc_density_scale=1.0)
 # refine_rough: a rough init (degrees off, e.g. transnet's chain): 200 px, planes 32..256, a 10x larger pose lr,
 # translation steps as large as rotation steps (near = 1 units), no prior, a short warm-up and coarse-to-fine over
@@ -539,8 +554,8 @@ _REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_samples=32, s
 _REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256], lr_pose=1e-2, lr_pose_end=1e-4,
                      pose_prior=0.0, pose_warmup=0.1, c2f_end=0.6, pose_trans_scale=1.0)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
-              n_samples=128, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5, c2f_start=0.1,
-              c2f_end=0.5, edge_fraction=0.0, num_threads=0,
+              n_samples=128, n_importance=0, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
+              c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0,
               grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
 _PRESETS = {
     "default": {},

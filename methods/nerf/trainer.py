@@ -35,6 +35,21 @@ from methods.nerf.rays import (camera_directions, importance_s, intersect_box, n
 from methods.nerf.render import composite, sample_deltas
 
 
+# rays and samples for the config values left at None (auto), per field space; measured at the tiny preset (100 px,
+# 6000 steps, one core). box, lego from noise 0.15: 1024 rays x (8 stratified + 24 importance) gave 0.434 / 0.348
+# deg (seeds 0, 1), 1024 x 32 stratified 0.602 / 0.477, 2048 x 16 stratified 0.845 (the samples sat ~0.2 apart on
+# a ray, about lego's finest parts). ndc, fern from identity: 2048 x 16 stratified 3.19 deg, but 1024 x (8 + 24)
+# diverged (62.6 deg; synthetic-forward 3.89 -> 15.3 deg): 8 samples over disparity [1, 0] are too few for the
+# first pass to see a forward-facing scene's depths before the poses have settled.
+AUTO_SAMPLING = {"box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24},
+                 "ndc": {"n_rays": 2048, "n_samples": 16, "n_importance": 0}}
+
+
+def resolve_sampling(config: dict, kind: str) -> dict:
+    """config with n_rays / n_samples / n_importance left at None (auto) set from AUTO_SAMPLING[kind]."""
+    return {**config, **{k: v for k, v in AUTO_SAMPLING[kind].items() if config.get(k) is None}}
+
+
 def psnr_from_mse(mse: float) -> float:
     return float(-10.0 * math.log10(max(mse, 1e-10)))
 
@@ -63,7 +78,7 @@ class NerfTrainer:
                  train: np.ndarray, fixed: np.ndarray, space: Space, device: str, seed: int,
                  refine_poses: bool, learn_focal: bool, coarse_to_fine: bool,
                  pivot_depth: np.ndarray | None = None):
-        self.cfg = config
+        self.cfg = resolve_sampling(config, space.kind)
         self.device = torch.device(device)
         self.space = space
         self.steps = int(config["steps"])
@@ -192,7 +207,7 @@ class NerfTrainer:
         is rendered, with gradients, from all n_samples + n_importance samples in depth order."""
         sp = self.space
         S = int(self.cfg["n_samples"])
-        n_fine = int(self.cfg.get("n_importance", 0))
+        n_fine = int(self.cfg.get("n_importance") or 0)
         inverse_depth = sp.kind != "box"
         with record_function("nerf.sample"):
             origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
