@@ -586,6 +586,19 @@ def test_importance_sampling_finds_the_surface_that_stratified_samples_blur():
     assert err_importance < 0.3 * err_stratified, (err_importance, err_stratified)
 
 
+def test_rays_that_miss_the_box_have_no_depth():
+    # the ball field in a 1.5 box seen from ~9 away: the corner rays miss the box; their depth is 0 (a DepthImage's
+    # "no data"), the others' lies within the box's depth range, so a render's depth colour map spans the object
+    tr = _tiny_trainer()
+    tr.field = _BallField()
+    tr.poses = PoseCorrections(orbit_poses(4, radius=8.0), np.zeros(4, bool))
+    _, depth = tr.render_image(0)
+    missed = depth == 0
+    assert missed.any() and not missed.all()
+    distance = 8.0 * math.sqrt(1 + 0.6 ** 2)
+    assert depth[~missed].min() > distance - 1.5 * math.sqrt(3) and depth[~missed].max() < distance + 1.5 * math.sqrt(3)
+
+
 def test_occupancy_grid_marks_only_empty_cells_empty():
     from methods.nerf.occupancy import OccupancyGrid
 

@@ -186,3 +186,18 @@ def test_no_graphics_adapter_is_one_line(runs_dir, tmp_path):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "headless Rerun viewer could not start" in lines[0] and "install-viewer-deps" in lines[0]
     assert not (tmp_path / "x.png").exists()
+
+
+def test_a_view_prefix_must_name_one_view():
+    # no viewer needed: _view_id reads the viewer state's views (name, origin, visible, view_id)
+    from types import SimpleNamespace
+
+    from harness.core.errors import HarnessError
+
+    views = [SimpleNamespace(name=n, origin=n, visible=True, view_id=i)
+             for i, n in enumerate(["render/50/rgb", "render/50/depth", "reference (grey) vs barf (aligned)"])]
+    state = SimpleNamespace(views=views)
+    assert snap._view_id(state, "render/50/depth") == 1
+    assert snap._view_id(state, COMPARISON) == 2
+    with pytest.raises(HarnessError, match=r"--view render: matches 2 views \(render/50/depth, render/50/rgb\)"):
+        snap._view_id(state, "render")

@@ -243,7 +243,11 @@ class NerfTrainer:
         sigma = sigma.view(t.shape) * hit[:, None]
         with record_function("nerf.composite"):
             deltas = sample_deltas(t, t_far, dirs.norm(dim=-1)) * self.delta_scale
-            return composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
+            out = composite(sigma, rgb.view(t.shape + (3,)), deltas, t, self.background)
+            # a ray that misses the box has no depth (0: "no data" in a DepthImage); its t is wherever the slab test
+            # left it, up to ~1e3 for rays grazing a face, which squashed a render's depth colour map to one shade
+            out["depth"] = torch.where(hit, out["depth"], torch.zeros_like(out["depth"]))
+            return out
 
     def _field_coords(self, origins: torch.Tensor, dirs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Field coordinates (R, S, 3) of the samples at t (R, S) on rays (origins, dirs (R, 3)): the box scaled
@@ -333,7 +337,8 @@ class NerfTrainer:
 
     @torch.no_grad()
     def render_image(self, i: int, world_from_cam: torch.Tensor | None = None, chunk: int = 4096):
-        """Render image i (at its current pose, or `world_from_cam` (4, 4)). Returns rgb (H, W, 3), depth (H, W)."""
+        """Render image i (at its current pose, or `world_from_cam` (4, 4)). Returns rgb (H, W, 3), depth (H, W)
+        (camera depth; 0 where the ray misses the box)."""
         idx_all = torch.full((self.h * self.w,), i, device=self.device, dtype=torch.long)
         pose = self.poses.all()[i] if world_from_cam is None else world_from_cam.to(self.device, torch.float32)
         K = self.intrinsics(idx_all[:1])[0]

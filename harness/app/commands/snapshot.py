@@ -160,11 +160,16 @@ def _set_time(viewer: Any, state: Any, time_spec: tuple[str, int] | None) -> Non
 
 
 def _view_id(state: Any, name: str) -> str:
-    """The id of the view called `name` (or with that origin, or whose name starts with it)."""
+    """The id of the view called `name` (or with that origin, or the one view whose name starts with it)."""
     views = [v for v in state.views if v.visible]
     for match in (lambda v: v.name == name, lambda v: v.origin.strip("/") == name.strip("/"),
                   lambda v: v.name.startswith(name)):
         found = [v for v in views if match(v)]
+        if len({v.name for v in found}) > 1:
+            # a prefix of several views ("render": render/50/rgb and render/50/depth) picked one of them by the
+            # viewer's order: a depth map where the colour render was meant
+            names = ", ".join(sorted(v.name for v in found))
+            raise HarnessError(f"--view {name}: matches {len(found)} views ({names}); name one")
         if found:
             return found[0].view_id
     shown = ", ".join(sorted({v.name for v in views}))
