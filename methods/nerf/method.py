@@ -533,8 +533,8 @@ class NerfBase(Method):
 
 
 # tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px, 6000 steps, rays and samples per space as in
-# trainer.AUTO_SAMPLING, tri-planes 16..128, one torch thread); medium: 100 px, more samples and steps; paper: BARF's own scale (MLP
-# field, 400 px, 200k steps, GPU). Presets are partial overrides of NerfOptions' defaults.
+# trainer.AUTO_SAMPLING, tri-planes 16..128, one torch thread); medium: 100 px, more samples and steps; paper: BARF's
+# own scale (MLP field, 400 px, 200k steps, GPU). Presets are partial overrides of NerfOptions' defaults.
 _MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
                lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
@@ -546,8 +546,8 @@ _MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 
 # they lifted psnr_train at the end of the warm-up from 27.3 to 31.6 dB, and the rotation error after the release
 # went 0.13 -> 0.12 deg instead of 0.13 -> 0.62).
 _REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_rays=2048, n_samples=32, n_importance=0,
-               smooth_grad=True, steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3, lr_pose_end=1e-5, pose_prior=10.0,
-               ndc_density_scale=1.0)
+               smooth_grad=True, steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3,
+               lr_pose_end=1e-5, pose_prior=10.0, ndc_density_scale=1.0)
 # refine_rough: a rough init (degrees off, e.g. transnet's chain): 200 px, planes 32..256, a 10x larger pose lr,
 # translation steps as large as rotation steps (near = 1 units), no prior, a short warm-up and coarse-to-fine over
 # the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).
