@@ -357,9 +357,10 @@ class NerfBase(Method):
 
     def _hold_first(self) -> bool:
         """fix_first resolved: auto holds the first camera except for init=noise. Under noise the held camera keeps
-        its own perturbation, which the rest then bend towards: on lego (tiny, seed 0) camera 0 ended 4.2 deg off
-        (its noise: 5.6 deg) and the mean translation error was 2.13 x100 against 1.12 with every camera free (the
-        gauge is then fixed by the evaluation's Sim(3) alignment alone, as in BARF)."""
+        its own perturbation, which the rest then bend towards: on lego (tiny, seeds 0, 1, 2) camera 0 ended 4.2,
+        14.5 and 26.7 deg off (its noise: 5.6, 14.2, 27.9) and the mean translation error was 2.13 / 3.07 / 4.53 x100
+        against 1.12 / 0.85 / 7.47 with every camera free (the gauge then fixed by the evaluation's Sim(3) alignment
+        alone, as in BARF; seed 2 free lost one camera). methods/nerf/README.md has the table."""
         mode = self.options.fix_first
         return mode == "true" or (mode == "auto" and self.options.init != "noise")
 
