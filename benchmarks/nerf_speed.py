@@ -23,8 +23,8 @@ import time
 import numpy as np
 import torch
 
-PHASES = ("nerf.sample", "nerf.importance", "nerf.encode", "nerf.decode", "nerf.composite", "nerf.backward", "nerf.optimiser",
-          "nerf.occupancy")
+PHASES = ("nerf.sample", "nerf.importance", "nerf.encode", "nerf.decode", "nerf.composite", "nerf.backward",
+          "nerf.optimiser", "nerf.occupancy")
 
 
 def phase_shares(prof, total_s: float) -> str:
@@ -101,7 +101,8 @@ def main() -> None:
             if hasattr(tr, "samples_drawn"):
                 evaluated = f"{(tr.samples_evaluated - evald0) / max(tr.samples_drawn - drawn0, 1):.2f}"
             line = (f"{args.label + ' ' if args.label else ''}{name:6s} {preset:12s} {images.shape[2]}x{images.shape[1]} "
-                    f"rays {cfg['n_rays']} x {cfg['n_samples']}{f'+{n_fine}' if n_fine else ''} {cfg['field']}: {args.steps / dt:6.2f} it/s "
+                    f"rays {cfg['n_rays']} x {cfg['n_samples']}{f'+{n_fine}' if n_fine else ''} {cfg['field']}: "
+                    f"{args.steps / dt:6.2f} it/s "
                     f"{ray_samples / dt / 1e3:7.0f} k ray-samples/s, evaluated {evaluated}")
             if prof is not None:
                 line += " | " + phase_shares(prof, dt)

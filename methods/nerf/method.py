@@ -15,8 +15,8 @@ register are left out and stay unregistered.
 For another method's poses use preset `refine` (good init: field warm-up at frozen poses, small pose lr, prior) or
 `refine_rough` (degrees off: larger lr, coarse-to-fine); with space=ndc the near/far then come from that run's
 points or from flow triangulated with its poses (`ndc_bounds`, bounds.py), never from the reference.
-The first usable camera is held fixed (the gauge; `fix_first`), except under init=noise. Results are in the method's own frame (the initial
-poses' frame, object-centred and rescaled internally, then mapped back).
+The first usable camera is held fixed (the gauge; `fix_first`), except under init=noise. Results are in the method's
+own frame (the initial poses' frame, object-centred and rescaled internally, then mapped back).
 
 Evaluation goes through the probe: BARF's rotation/translation errors of the training cameras at every log step
 (`probe.poses(..., protocol="barf")`, the curve in the results' "evaluation") and the PSNR of held-out views

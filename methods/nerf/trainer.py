@@ -38,9 +38,9 @@ from methods.nerf.render import composite, sample_deltas
 # rays and samples for the config values left at None (auto), per field space; measured at the tiny preset (100 px,
 # 6000 steps, one core). box, lego from noise 0.15: 1024 rays x (8 stratified + 24 importance) gave 0.434 / 0.348
 # / 1.008 deg (seeds 0, 1, 2; seed 2 lost one camera), 1024 x 32 stratified 0.602 / 0.477, 2048 x 16 stratified
-# 0.845 (seed 0; the samples sat ~0.2 apart on a ray, about lego's finest parts). ndc, fern from identity: 2048 x 16 stratified 3.19 deg, but 1024 x (8 + 24)
-# diverged (62.6 deg; synthetic-forward 3.89 -> 15.3 deg): 8 samples over disparity [1, 0] are too few for the
-# first pass to see a forward-facing scene's depths before the poses have settled.
+# 0.845 (seed 0; the samples sat ~0.2 apart on a ray, about lego's finest parts). ndc, fern from identity: 2048 x 16
+# stratified 3.19 deg, but 1024 x (8 + 24) diverged (62.6 deg; synthetic-forward 3.89 -> 15.3 deg): 8 samples over
+# disparity [1, 0] are too few for the first pass to see a forward-facing scene's depths before the poses settle.
 AUTO_SAMPLING = {"box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24},
                  "ndc": {"n_rays": 2048, "n_samples": 16, "n_importance": 0}}
 
