@@ -155,7 +155,7 @@ def choose_space(init: str, has_bounds: bool, world_from_cam: np.ndarray) -> tup
     within FORWARD_FACING_DEG of their mean direction, else box (orbits and hemispheres spread far wider). NDC needs
     the scene in front of the first camera; a box around an object suits views from all sides.
     """
-    if init in ("identity", "noise", "reference"):
+    if init in INIT_BUILTIN:
         return ("ndc", "LLFF bounds") if has_bounds else ("box", "no LLFF bounds")
     axes = world_from_cam[:, :3, 2]
     axes = axes[np.isfinite(axes).all(1)]

@@ -16,6 +16,14 @@ def sample_deltas(t: torch.Tensor, t_far: torch.Tensor, dir_norm: torch.Tensor) 
     return dt * dir_norm[:, None]
 
 
+def render_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    """Rendering weights w_i = T_i alpha_i (R, S) of densities sigma (R, S) >= 0 over intervals deltas (R, S)."""
+    alpha = 1.0 - torch.exp(-sigma * deltas)
+    # exclusive cumulative product of (1 - alpha): transmittance before each sample
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-10], -1), -1)[:, :-1]
+    return alpha * trans
+
+
 def composite(sigma: torch.Tensor, rgb: torch.Tensor, deltas: torch.Tensor, t: torch.Tensor,
               background: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
     """Render rays from densities sigma (R, S) >= 0, colours rgb (R, S, 3), deltas (R, S), sample params t (R, S).
@@ -24,10 +32,7 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, deltas: torch.Tensor, t: t
     (expected t, i.e. camera depth for unit-z directions, with background weight at the last sample),
     opacity (R,) and weights (R, S).
     """
-    alpha = 1.0 - torch.exp(-sigma * deltas)
-    # exclusive cumulative product of (1 - alpha): transmittance before each sample
-    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-10], -1), -1)[:, :-1]
-    weights = alpha * trans
+    weights = render_weights(sigma, deltas)
     opacity = weights.sum(-1)
     color = (weights[..., None] * rgb).sum(-2)
     if background is not None:

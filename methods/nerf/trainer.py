@@ -32,7 +32,7 @@ from methods.nerf.occupancy import OccupancyGrid
 from methods.nerf.poses import PoseCorrections
 from methods.nerf.rays import (camera_directions, importance_s, intersect_box, ndc_from_points, pixel_grid, rays_world,
                                stratified_s, t_from_s)
-from methods.nerf.render import composite, sample_deltas
+from methods.nerf.render import composite, render_weights, sample_deltas
 
 
 # rays and samples for the config values left at None (auto), per field space; measured at the tiny preset (100 px,
@@ -207,7 +207,7 @@ class NerfTrainer:
         is rendered, with gradients, from all n_samples + n_importance samples in depth order."""
         sp = self.space
         S = int(self.cfg["n_samples"])
-        n_fine = int(self.cfg.get("n_importance") or 0)
+        n_fine = int(self.cfg["n_importance"])  # resolved (resolve_sampling): never None here
         inverse_depth = sp.kind != "box"
         with record_function("nerf.sample"):
             origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
@@ -225,10 +225,9 @@ class NerfTrainer:
                 t0 = t_from_s(t_near, t_far, s, inverse_depth)
                 x0 = self._field_coords(origins, dirs, t0).reshape(-1, 3)
                 keep0 = self.occupancy.mask(x0) if self.occupancy_active else None
-                sigma0, rgb0 = self._query_field(x0, alpha, keep0)
-                sigma0 = sigma0.view(t0.shape) * hit[:, None]
-                deltas0 = sample_deltas(t0, t_far, dirs.norm(dim=-1)) * self.delta_scale
-                weights0 = composite(sigma0, rgb0.view(t0.shape + (3,)), deltas0, t0)["weights"]
+                sigma0 = self._query_field(x0, alpha, keep0)[0].view(t0.shape) * hit[:, None]
+                # the weights alone: the colour of this pass is never used
+                weights0 = render_weights(sigma0, sample_deltas(t0, t_far, dirs.norm(dim=-1)) * self.delta_scale)
                 s = torch.sort(torch.cat([s, importance_s(weights0, n_fine, perturb, self.gen)], -1), -1).values
         with record_function("nerf.sample"):
             t = t_from_s(t_near, t_far, s, inverse_depth)
