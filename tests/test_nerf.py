@@ -17,7 +17,7 @@ from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
 from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
 from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
 from methods.nerf.rays import (camera_directions, importance_s, intersect_box, ndc_from_points, pixel_grid, rays_world,
-                               stratified_t)
+                               stratified_s, t_from_s)
 from methods.nerf.render import composite, sample_deltas
 from methods.nerf.trainer import NerfTrainer, Space
 
@@ -77,11 +77,11 @@ def test_box_intersection_and_samples():
     t0, t1, hit = intersect_box(o, d, 1.0)
     assert hit.tolist() == [True, False]
     assert t0[0].item() == pytest.approx(4.0) and t1[0].item() == pytest.approx(6.0)
-    t = stratified_t(t0[:1], t1[:1], 4, perturb=False)
+    t = t_from_s(t0[:1], t1[:1], stratified_s(1, 4, perturb=False))
     assert torch.allclose(t, torch.tensor([[4.25, 4.75, 5.25, 5.75]]))
-    t = stratified_t(t0[:1], t1[:1], 16, perturb=True, generator=torch.Generator().manual_seed(0))
+    t = t_from_s(t0[:1], t1[:1], stratified_s(1, 16, perturb=True, generator=torch.Generator().manual_seed(0)))
     assert bool((t >= 4).all() and (t <= 6).all() and (t.diff() > 0).all())
-    ti = stratified_t(torch.tensor([1.0]), torch.tensor([100.0]), 3, perturb=False, inverse_depth=True)
+    ti = t_from_s(torch.tensor([1.0]), torch.tensor([100.0]), stratified_s(1, 3, perturb=False), inverse_depth=True)
     assert torch.allclose(1 / ti, torch.tensor([[1 - 0.99 / 6, 0.505, 0.01 + 0.99 / 6]]), atol=1e-5)
 
 

@@ -76,16 +76,6 @@ def t_from_s(t_near: torch.Tensor, t_far: torch.Tensor, s: torch.Tensor, inverse
     return t_near[:, None] + (t_far - t_near)[:, None] * s
 
 
-def stratified_t(t_near: torch.Tensor, t_far: torch.Tensor, n_samples: int, perturb: bool,
-                 generator: torch.Generator | None = None, inverse_depth: bool = False) -> torch.Tensor:
-    """Sample parameters (R, S) in [t_near, t_far] (R,): one per equal bin, jittered inside it if `perturb`.
-
-    inverse_depth: bins equal in 1/t (disparity) instead of t, for forward-facing scenes (needs t_near > 0).
-    """
-    s = stratified_s(t_near.shape[0], n_samples, perturb, generator, t_near.device)
-    return t_from_s(t_near, t_far, s, inverse_depth)
-
-
 def importance_s(weights: torch.Tensor, n_samples: int, perturb: bool,
                  generator: torch.Generator | None = None, uniform_mix: float = 0.01) -> torch.Tensor:
     """NeRF's hierarchical sampling in s: positions (R, n) in [0, 1] drawn from the piecewise-constant density
