@@ -9,7 +9,8 @@ WGPU_BACKEND=vulkan, which is set unless the environment says otherwise. The hea
 What is captured: the recording's own default layout (the blueprint the recorder wrote), the time cursor at the end
 of the timeline the layout opens on (or where --time puts it), after the picture stops changing (images decode and
 the viewer's start-up notices fade out; at most SETTLE_TIMEOUT_S). --view NAME captures one view alone (its name or
-origin as the layout shows it, e.g. `images/0` or a prefix of the comparison view's name such as `reference`).
+origin as the layout shows it, e.g. `images/0`, or a prefix of one view's name such as `reference` for the
+comparison view; a prefix shared by several views, such as `render`, is refused with their names).
 
 A bench folder (table.md and results.json beside its runs) gives one PNG per dataset: the runs of that dataset
 opened together (they share the bench's recording id, so the methods overlay) with a layout made for all of them
@@ -392,7 +393,8 @@ def snapshot_target(target: Path, out: Path | None = None, *, view: str | None =
 @click.option("-o", "--out", "out", default=None, type=click.Path(),
               help="PNG to write (default: beside the recording); for a bench folder, the folder for its PNGs.")
 @click.option("--view", default=None, metavar="NAME",
-              help="Capture only this view (its name or origin, e.g. images/0), not the whole viewer.")
+              help="Capture only this view (its name, its origin or a prefix of one name, e.g. images/0, "
+                   "render/50/rgb, reference), not the whole viewer.")
 @click.option("--time", "time_spec", default=None, metavar="TIMELINE=VALUE",
               help="Put the time cursor here (e.g. step=500); default: the end of the timeline the layout opens on.")
 @user_errors
