@@ -731,6 +731,9 @@ def test_space_auto_picks_ndc_for_forward_facing_captures_only():
     n = 12
     orbit = orbit_poses(n)  # cameras all around an object
     assert choose_space("identity", True, np.repeat(np.eye(4)[None], n, 0))[0] == "ndc"  # LLFF bounds
+    # identity without LLFF bounds (synthetic-forward): still ndc, a box would sit on the cameras themselves
+    assert choose_space("identity", False, np.repeat(np.eye(4)[None], n, 0))[0] == "ndc"
+    assert choose_space("reference", True, orbit)[0] == "ndc"  # LLFF bounds with the dataset's frame
     assert choose_space("noise", False, orbit)[0] == "box"  # Blender: no bounds
     assert choose_space("sfm", False, orbit)[0] == "box"
     forward = np.repeat(np.eye(4)[None], n, 0)

@@ -58,8 +58,8 @@ class NerfOptions(Options):
     init_noise: float = option(0.15, "init=noise: standard deviation of the se(3) perturbation (rad / units)",
                                minimum=0.0)
     space: str = option("auto", "field space: box (object-centric), ndc (forward-facing) or auto (ndc for a "
-                        "forward-facing capture: LLFF bounds with a dataset-frame init, or initial poses looking "
-                        "within 45 deg of one direction; else box; see choose_space)", choices=("auto", "box", "ndc"))
+                        "forward-facing capture: init=identity, LLFF bounds with a dataset-frame init, or initial "
+                        "poses looking within 45 deg of one direction; else box; see choose_space)", choices=("auto", "box", "ndc"))
     bound: float = option(1.5, "box half-size in units where cameras are ~4 from the object centre", minimum=0.01)
     near: float = option(0.0, "ndc: > 0 = this near depth (initial poses' units), 0 = from ndc_bounds", minimum=0.0)
     far: float = option(0.0, "ndc: > 0 = this far depth, 0 = from ndc_bounds", minimum=0.0)
@@ -149,12 +149,16 @@ FORWARD_FACING_DEG = 45.0
 def choose_space(init: str, has_bounds: bool, world_from_cam: np.ndarray) -> tuple[str, str]:
     """(box | ndc, why) for space=auto.
 
-    init identity / noise / reference (the dataset's own frame): ndc when the scene carries LLFF near/far bounds (a
-    forward-facing capture in the LLFF layout: BARF's LLFF protocol), else box (Blender, synthetic scenes). An init
+    init identity: ndc always. Every camera starts at the first, which only means something for a forward-facing
+    capture (BARF's LLFF protocol); a box would be centred on the cameras themselves (object_frame of identical
+    poses), with the scene outside it. init noise / reference (the dataset's own frame): ndc when the scene carries
+    LLFF near/far bounds (a forward-facing capture in the LLFF layout), else box (Blender, synthetic scenes). An init
     from another run: ndc when every initial optical axis (world_from_cam (N, 4, 4), the third rotation column) lies
     within FORWARD_FACING_DEG of their mean direction, else box (orbits and hemispheres spread far wider). NDC needs
     the scene in front of the first camera; a box around an object suits views from all sides.
     """
+    if init == "identity":
+        return "ndc", "identity: every camera at the first (forward-facing protocol)"
     if init in INIT_BUILTIN:
         return ("ndc", "LLFF bounds") if has_bounds else ("box", "no LLFF bounds")
     axes = world_from_cam[:, :3, 2]
