@@ -356,11 +356,13 @@ def test_fix_first_pins_the_first_training_camera(monkeypatch):
         run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init, "fix_first": fix}), scene)
     assert seen["noise"].sum() == 0
     assert seen["reference"].tolist() == [True, False, False, False]
-    # auto: every camera free under noise (each carries its own perturbation), the first held otherwise
-    for init in ("noise", "identity"):
+    # auto: every camera free under noise (each carries its own perturbation) and identity (a held first camera
+    # ends the outlier), the first held for known or another run's poses
+    for init in ("noise", "identity", "reference"):
         run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init}), scene)
     assert seen["noise"].sum() == 0
-    assert seen["identity"].tolist() == [True, False, False, False]
+    assert seen["identity"].sum() == 0
+    assert seen["reference"].tolist() == [True, False, False, False]
 
 
 def test_recording_has_camera_steps_renders_and_curves(tmp_path):
@@ -674,9 +676,13 @@ def _rotation_scene(n: int = 6, size: int = 24, max_deg: float = 6.0, seed: int 
 
 def test_identity_start_in_ndc_lowers_the_rotation_error():
     # init=identity, space=ndc: near = 1, far = infinity (no bounds given, none read); the cameras' rotations
-    # relative to the first (the frame identity means) come down from the identity start. Seed 0, 100 steps: 5.5
-    # -> 1.9 deg mean; the test asks for below 0.6 x the start
+    # relative to the first (the frame identity means; every camera is free under identity, so the error is
+    # measured gauge-free, relative to camera 0) come down from the identity start. Seed 0, 100 steps: 5.5 ->
+    # 0.38 deg mean (2.04 with fix_first=true); the test asks for below 0.6 x the start
     from harness.core.metrics import rotation_angle_between
+
+    def relative_to_first(R: np.ndarray) -> np.ndarray:  # (N, 3, 3) -> R_0^T R_i
+        return np.swapaxes(R[:1], -1, -2) @ R
 
     scene = _rotation_scene()
     method = Barf.create("default", **{**REDUCED, "max_size": 0, "steps": 100, "n_rays": 256, "n_samples": 8,
@@ -684,10 +690,12 @@ def test_identity_start_in_ndc_lowers_the_rotation_error():
                          space="ndc", init="identity")
     result = run_on_scene(method, scene)
     assert result.stats["ndc_bounds_source"] == "unbounded" and result.stats["ndc_far"] is None
-    ref = scene.world_from_cam[:, :3, :3]
-    start = np.degrees(rotation_angle_between(np.repeat(np.eye(3)[None], len(ref), 0), ref))
-    end = np.degrees(rotation_angle_between(result.world_from_cam[:, :3, :3], ref))
-    assert end[0] == 0.0 and end.mean() < 0.6 * start.mean()
+    assert result.stats["fix_first"] is False
+    ref = relative_to_first(scene.world_from_cam[:, :3, :3])
+    start = np.degrees(rotation_angle_between(np.repeat(np.eye(3)[None], len(ref), 0), ref))[1:]
+    end = np.degrees(rotation_angle_between(relative_to_first(result.world_from_cam[:, :3, :3]), ref))[1:]
+    print(f"relative to camera 0: {start.mean():.2f} -> {end.mean():.2f} deg")
+    assert end.mean() < 0.6 * start.mean()
 
 
 class _ScaledBall(_BallField):

@@ -15,7 +15,8 @@ register are left out and stay unregistered.
 For another method's poses use preset `refine` (good init: field warm-up at frozen poses, small pose lr, prior) or
 `refine_rough` (degrees off: larger lr, coarse-to-fine); with space=ndc the near/far then come from that run's
 points or from flow triangulated with its poses (`ndc_bounds`, bounds.py), never from the reference.
-The first usable camera is held fixed (the gauge; `fix_first`), except under init=noise. Results are in the method's
+The first usable camera is held fixed (the gauge; `fix_first`), except under init=noise and init=identity (every
+camera free, BARF's choice: the evaluation's Sim(3) alignment fixes the gauge). Results are in the method's
 own frame (the initial poses' frame, object-centred and rescaled internally, then mapped back).
 
 Evaluation goes through the probe: BARF's rotation/translation errors of the training cameras at every log step
@@ -129,8 +130,8 @@ class NerfOptions(Options):
                              "point it looks at (box space)", choices=("camera", "object"))
     fix_first: str = option("auto", "hold the first training camera fixed (the gauge): true, false, or auto: "
                             "free for init=noise (every initial pose carries noise, and a held camera keeps its "
-                            "own), held otherwise (identity: the first camera is the world's origin)",
-                            choices=("auto", "true", "false"))
+                            "own) and init=identity (a held first camera ends the outlier), held for reference "
+                            "and another run's poses", choices=("auto", "true", "false"))
     holdout_every: int = option(0, "> 0: every k-th image is held out for psnr_test (not registered)", minimum=0)
     n_test_views: int = option(8, "at most this many held-out views are rendered for psnr_test (0: all)",
                                minimum=0)
@@ -360,13 +361,18 @@ class NerfBase(Method):
         return np.stack(imgs).astype(np.float32) / 255.0, K
 
     def _hold_first(self) -> bool:
-        """fix_first resolved: auto holds the first camera except for init=noise. Under noise the held camera keeps
-        its own perturbation, which the rest then bend towards: on lego (tiny, seeds 0, 1, 2) camera 0 ended 4.2,
-        14.5 and 26.7 deg off (its noise: 5.6, 14.2, 27.9) and the mean translation error was 2.13 / 3.07 / 4.53 x100
-        against 1.12 / 0.85 / 7.47 with every camera free (the gauge then fixed by the evaluation's Sim(3) alignment
-        alone, as in BARF; seed 2 free lost one camera). methods/nerf/README.md has the table."""
+        """fix_first resolved: auto holds the first camera except for init=noise and init=identity, where every
+        camera is free and the evaluation's Sim(3) alignment fixes the gauge (BARF's choice).
+
+        noise: the held camera keeps its own perturbation, which the rest then bend towards: on lego (tiny, seeds
+        0, 1, 2) camera 0 ended 4.2, 14.5 and 26.7 deg off (its noise: 5.6, 14.2, 27.9) and the mean translation
+        error was 2.13 / 3.07 / 4.53 x100 against 1.12 / 0.85 / 7.47 with every camera free (seed 2 free lost one
+        camera). identity: the held first camera ended the outlier (fern, tiny, seed 0: 6.2 deg against 2.2-4.2
+        for the rest; pairs with it 6.2 deg off, the others 1.3), and freeing it took fern from 3.19 deg / 40.8 x100
+        / ate_rel 0.242 to 3.21 / 14.5 / 0.036, synthetic-forward from 3.89 / 11.8 / 0.219 to 3.56 / 9.5 / 0.041.
+        methods/nerf/README.md has the tables."""
         mode = self.options.fix_first
-        return mode == "true" or (mode == "auto" and self.options.init != "noise")
+        return mode == "true" or (mode == "auto" and self.options.init not in ("noise", "identity"))
 
     def _init_in_dataset_frame(self) -> bool:
         """True when the initial poses are in the dataset's own frame and units (identity, reference, noise),
