@@ -679,10 +679,7 @@ def test_identity_start_in_ndc_lowers_the_rotation_error():
     # relative to the first (the frame identity means; every camera is free under identity, so the error is
     # measured gauge-free, relative to camera 0) come down from the identity start. Seed 0, 100 steps: 5.5 ->
     # 0.38 deg mean (2.04 with fix_first=true); the test asks for below 0.6 x the start
-    from harness.core.metrics import rotation_angle_between
-
-    def relative_to_first(R: np.ndarray) -> np.ndarray:  # (N, 3, 3) -> R_0^T R_i
-        return np.swapaxes(R[:1], -1, -2) @ R
+    from harness.core.metrics import relative_rotation_errors
 
     scene = _rotation_scene()
     method = Barf.create("default", **{**REDUCED, "max_size": 0, "steps": 100, "n_rays": 256, "n_samples": 8,
@@ -691,10 +688,10 @@ def test_identity_start_in_ndc_lowers_the_rotation_error():
     result = run_on_scene(method, scene)
     assert result.stats["ndc_bounds_source"] == "unbounded" and result.stats["ndc_far"] is None
     assert result.stats["fix_first"] is False
-    ref = relative_to_first(scene.world_from_cam[:, :3, :3])
-    start = np.degrees(rotation_angle_between(np.repeat(np.eye(3)[None], len(ref), 0), ref))[1:]
-    end = np.degrees(rotation_angle_between(relative_to_first(result.world_from_cam[:, :3, :3]), ref))[1:]
-    print(f"relative to camera 0: {start.mean():.2f} -> {end.mean():.2f} deg")
+    ref, n = scene.world_from_cam, len(scene.world_from_cam)
+    # the pairs (0, j) lead relative_rotation_errors' np.triu_indices order
+    start = relative_rotation_errors(np.repeat(np.eye(4)[None], n, 0), ref)[: n - 1]
+    end = relative_rotation_errors(result.world_from_cam, ref)[: n - 1]
     assert end.mean() < 0.6 * start.mean()
 
 
