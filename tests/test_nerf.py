@@ -356,8 +356,8 @@ def test_fix_first_pins_the_first_training_camera(monkeypatch):
         run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init, "fix_first": fix}), scene)
     assert seen["noise"].sum() == 0
     assert seen["reference"].tolist() == [True, False, False, False]
-    # auto: every camera free under noise (each carries its own perturbation) and identity (a held first camera
-    # ends the outlier), the first held for known or another run's poses
+    # auto: every camera free under noise (each carries its own perturbation) and identity (held, the first camera
+    # ended the worst placed), the first held for known or another run's poses
     for init in ("noise", "identity", "reference"):
         run_on_scene(Barf.create("default", **{**REDUCED, "steps": 2, "init": init}), scene)
     assert seen["noise"].sum() == 0

@@ -130,7 +130,7 @@ class NerfOptions(Options):
                              "point it looks at (box space)", choices=("camera", "object"))
     fix_first: str = option("auto", "hold the first training camera fixed (the gauge): true, false, or auto: "
                             "free for init=noise (every initial pose carries noise, and a held camera keeps its "
-                            "own) and init=identity (a held first camera ends the outlier), held for reference "
+                            "own) and init=identity (held, the first camera ended the worst placed), held for reference "
                             "and another run's poses", choices=("auto", "true", "false"))
     holdout_every: int = option(0, "> 0: every k-th image is held out for psnr_test (not registered)", minimum=0)
     n_test_views: int = option(8, "at most this many held-out views are rendered for psnr_test (0: all)",
