@@ -478,6 +478,9 @@ def test_view_geometry():
     eye = view_eye(scene.world_from_cam)
     assert eye["eye_up"] @ np.array([0, 0, 1.0]) > 0.9  # up from the cameras, not Rerun's -y
     assert eye["position"][2] > 2.0  # seen from above
+    # a run that registered no image (colmap once found no model on the reduced scene) has no eye, no crash
+    assert view_eye(np.zeros((0, 4, 4))) is None
+    assert view_eye(np.full((3, 4, 4), np.nan)) is None
     K = scene.K[0]
     strip = frustum_strips(np.eye(4)[None], K[None], [(64, 48)], 2.0)[0]
     np.testing.assert_allclose(strip[1], 0.0)  # apex at the centre

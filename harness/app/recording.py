@@ -292,7 +292,7 @@ def view_eye(world_from_cam: np.ndarray, distance_spreads: float = 3.5, look_ahe
     forward-facing capture's eye looks one spread past the cameras, into the scene (the own-frame view, which
     frames the cameras alone, looks at their centre)."""
     poses = np.asarray(world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
-    poses = poses[np.isfinite(poses).reshape(len(poses), -1).all(axis=1)]
+    poses = poses[np.isfinite(poses).all(axis=(1, 2))]  # (0, 4, 4) too: a run that registered nothing
     if len(poses) < 2:
         return None
     centres = poses[:, :3, 3]
