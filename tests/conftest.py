@@ -53,7 +53,9 @@ def data_root() -> Path:
 # reference machine. pytest holds stderr, so the test's name and every thread's traceback go to WATCHDOG_LOG
 # (.ci/run prints it when the tests fail).
 TEST_WATCHDOG_S = float(os.environ.get("HARNESS_TEST_WATCHDOG_S", "900"))
-WATCHDOG_LOG = Path(tempfile.gettempdir()) / "pose-harness-test-watchdog.log"
+# One log per pytest-xdist worker (PYTEST_XDIST_WORKER: gw0, gw1, ...): each worker runs its own tests.
+WATCHDOG_LOG = Path(tempfile.gettempdir()) / "pose-harness-test-watchdog{}.log".format(
+    "-" + os.environ["PYTEST_XDIST_WORKER"] if os.environ.get("PYTEST_XDIST_WORKER") else "")
 _watchdog_file = None
 
 

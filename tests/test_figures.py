@@ -18,6 +18,9 @@ from harness.app import figures, runner  # noqa: E402
 from harness.app.cli import main  # noqa: E402
 from harness.core.errors import HarnessError  # noqa: E402
 
+# pytest-xdist (--dist loadgroup, pyproject addopts): its module-scoped run is made once, on one worker.
+pytestmark = pytest.mark.xdist_group("figures")
+
 TINY = {"dataset.n_views": "6", "dataset.width": "160", "dataset.height": "120"}
 
 

@@ -33,6 +33,10 @@ from click.testing import CliRunner
 from harness.core.options import option
 from tests.test_bench import TINY, Shift, ShiftOptions, metric_columns
 
+# pytest-xdist (--dist loadgroup, pyproject addopts): the module-scoped loopback cluster is started once, on one
+# worker, instead of once per worker.
+pytestmark = pytest.mark.xdist_group("ray")
+
 ray = pytest.importorskip("ray")
 
 PROJECT = Path(__file__).resolve().parents[1]

@@ -26,6 +26,9 @@ from harness.core.geometry import apply_sim3_to_poses, invert_pose, make_pose, p
 from harness.core.method import Method, MethodResult
 from harness.core.options import Options, option
 
+# pytest-xdist (--dist loadgroup, pyproject addopts): its module-scoped runs are made once, on one worker.
+pytestmark = pytest.mark.xdist_group("score_export")
+
 DATASET = "synthetic-forward"
 TINY = {"dataset.n_views": "8", "dataset.width": "96", "dataset.height": "72"}
 TINY_ARGS = [a for k, v in TINY.items() for a in ("--set", f"{k}={v}")]

@@ -23,6 +23,9 @@ from harness.app import bench, runner  # noqa: E402
 from harness.app.commands import snapshot as snap  # noqa: E402
 from harness.app.recording import read_rrd_rows  # noqa: E402
 
+# pytest-xdist (--dist loadgroup, pyproject addopts): one headless viewer for the module, started once on one worker.
+pytestmark = pytest.mark.xdist_group("snapshot")
+
 TINY = {"dataset.n_views": "8", "dataset.width": "192", "dataset.height": "144"}
 COMPARISON = "reference"  # the comparison view's name starts with it (--view takes a prefix)
 
