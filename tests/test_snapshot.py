@@ -204,3 +204,25 @@ def test_a_view_prefix_must_name_one_view():
     assert snap._view_id(state, COMPARISON) == 2
     with pytest.raises(HarnessError, match=r"--view render: matches 2 views \(render/50/depth, render/50/rgb\)"):
         snap._view_id(state, "render")
+
+
+def test_metrics_plot_frames_the_whole_run(viewer, tmp_path):
+    """The metrics plot opens on every step, not on the last ~1000 at the cursor (Rerun's own default framing).
+
+    A series logged over the first 1000 of 6000 steps only, zigzagging 0 / 10 every step, must be drawn in the
+    top of the plot's left part (the other series is flat at 0; the legend sits bottom left)."""
+    from harness.app.recording import Recorder
+    from tests.test_recording import fake_scene
+
+    rrd = tmp_path / "long.rrd"
+    with Recorder(rrd, method="barf") as rec:
+        rec.log_scene(fake_scene())
+        for s in range(0, 6000, 5):
+            rec.set_step(s)
+            rec.log_scalar("flat", 0.0)
+            if s < 1000:
+                rec.log_scalar("early", 10.0 * ((s // 5) % 2))
+    plot = _image(snap.take_snapshot([rrd], tmp_path / "metrics.png", view="metrics"))
+    h, w = plot.shape[:2]
+    top_left = plot[int(0.15 * h):int(0.45 * h), int(0.08 * w):int(0.14 * w)]
+    assert _drawn_fraction(top_left) > 0.2, f"the early steps are not in the plot ({_drawn_fraction(top_left):.3f})"

@@ -945,7 +945,12 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
     if documents:
         bottom += [rrb.TextDocumentView(origin=o, name="scores" if len(summaries) == 1 else o) for o in summaries]
     if metrics:
-        bottom.append(rrb.TimeSeriesView(origin="metrics", name="metrics"))
+        # The whole run on the x axis. Left to the viewer (Rerun 0.41), the plot opens on about the last 1000 steps
+        # at the time cursor (a 12000-step run showed 11000-12600); an independent axis with infinite bounds
+        # frames every step (tests/test_snapshot.py::test_metrics_plot_frames_the_whole_run).
+        whole_run = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+        bottom.append(rrb.TimeSeriesView(origin="metrics", name="metrics",
+                                         axis_x=rrb.TimeAxis(link="Independent", view_range=whole_run)))
     left = rrb.Vertical(main, rrb.Horizontal(contents=bottom), row_shares=[3, 1]) if bottom else main
     tabs: list[Any] = list(side)
     for tab, origins in (views or {}).items():
