@@ -588,6 +588,29 @@ def test_importance_sampling_finds_the_surface_that_stratified_samples_blur():
     assert err_importance < 0.3 * err_stratified, (err_importance, err_stratified)
 
 
+def test_importance_from_samples_all_stratified_before_and_follows_the_weights_after():
+    # importance_from=0.5 of 10 steps: at step 4 a ray's 8 + 24 samples are 32 stratified (the same depths as
+    # n_samples=32 with the same draws); at step 5 the 24 follow the first pass, as with importance_from=0
+    tr = _tiny_trainer(steps=10)
+    tr.field = _BallField()
+    idx = torch.arange(tr.h * tr.w) % tr.n
+    pix = torch.arange(tr.h * tr.w)
+
+    def render(it, **cfg):
+        tr.cfg, tr.it = {**tr.cfg, **cfg}, it
+        tr.gen.manual_seed(3)
+        return tr.render_rays(tr.uv[pix], idx, tr.poses(idx), tr.intrinsics(idx), True, 1.0)["depth"]
+
+    switched = {"n_samples": 8, "n_importance": 24, "importance_from": 0.5}
+    before = render(4, **switched)
+    assert tr.samples_per_ray() == (32, 0)
+    assert torch.equal(before, render(4, n_samples=32, n_importance=0, importance_from=0.0))
+    after = render(5, **switched)
+    assert tr.samples_per_ray() == (8, 24)
+    assert torch.equal(after, render(5, n_samples=8, n_importance=24, importance_from=0.0))
+    assert not torch.equal(before, after)
+
+
 def test_rays_that_miss_the_box_have_no_depth():
     # the ball field in a 1.5 box seen from ~9 away: the corner rays miss the box; their depth is 0 (a DepthImage's
     # "no data"), the others' lies within the box's depth range, so a render's depth colour map spans the object

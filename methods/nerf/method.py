@@ -93,6 +93,10 @@ class NerfOptions(Options):
     n_importance: int | None = option(None, "more samples per ray drawn where a pass without gradients over the "
                                       "stratified ones puts the rendering weight (NeRF's hierarchical sampling, "
                                       "one field; 0: off; none: auto, 24 in the box, 0 in ndc)", minimum=0)
+    importance_from: float = option(0.0, "fraction of the run before which a ray's n_samples + n_importance "
+                                    "samples are all stratified (no first pass), after which n_importance of "
+                                    "them follow the first pass's weights; 0: from the start", minimum=0.0,
+                                    maximum=1.0)
     edge_fraction: float = option(0.5, "share of rays drawn where the image has gradient (the pose signal), rest "
                                   "uniform", minimum=0.0, maximum=1.0)
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)

@@ -206,8 +206,7 @@ class NerfTrainer:
         the rendering weights, n_importance more samples are drawn from them (rays.importance_s) and the ray
         is rendered, with gradients, from all n_samples + n_importance samples in depth order."""
         sp = self.space
-        S = int(self.cfg["n_samples"])
-        n_fine = int(self.cfg["n_importance"])  # resolved (resolve_sampling): never None here
+        S, n_fine = self.samples_per_ray()
         inverse_depth = sp.kind != "box"
         with record_function("nerf.sample"):
             origins, dirs = rays_world(camera_directions(uv, K), world_from_cam)
@@ -272,11 +271,22 @@ class NerfTrainer:
         s, c = self.field(x.index_select(0, idx), alpha)
         return sigma.index_copy(0, idx, s), rgb.index_copy(0, idx, c)
 
+    def samples_per_ray(self) -> tuple[int, int]:
+        """(stratified, importance) samples per ray at this step. Before `importance_from` (fraction of the run)
+        all n_samples + n_importance are stratified: from identity in ndc the first pass cannot see the scene's
+        depths while every camera sits at the first one (1024 x (8 + 24) from the start diverged on fern), so the
+        weights it would follow are not there yet."""
+        S = int(self.cfg["n_samples"])
+        n_fine = int(self.cfg["n_importance"])  # resolved (resolve_sampling): never None here
+        if n_fine > 0 and self.it < float(self.cfg.get("importance_from", 0.0)) * self.steps:
+            return S + n_fine, 0
+        return S, n_fine
+
     def _sample_spacing(self, x: torch.Tensor) -> torch.Tensor:
         """Length (P,) of one sample interval at field coordinates x (P, 3) in the rendering's unit (world units x
         delta_scale, see __init__): the step the sampler takes there (box: the cube's width over n_samples; ndc:
         spacing in depth grows as z^2 in inverse depth)."""
-        S = int(self.cfg["n_samples"])
+        S = self.samples_per_ray()[0]
         sp = self.space
         if sp.kind == "box":
             return torch.full_like(x[:, 0], 2.0 * sp.bound / S)
