@@ -23,9 +23,9 @@ def test_reduced_run_of_every_method(method, tmp_path):
     overrides = {"dataset.n_views": "8", "dataset.width": "256", "dataset.height": "192"}
     if method in ("colmap", "glomap"):
         # One thread: COLMAP's threads draw from their own generators, so its result can depend on their timing.
-        # colmap found no model on this scene in 2 of ~5 full runs from a fresh clone beside another test worker
-        # (never alone: 19 of its 28 pairs verify as calibrated with 308-412 inliers). verbose: on a failure
-        # pytest shows COLMAP's own log.
+        # colmap found no model on this scene in 2 of ~5 full CI runs from a fresh clone (one serial, one beside
+        # another test worker), never alone or in the working checkout; 19 of its 28 pairs verify as calibrated
+        # with 308-412 inliers. verbose: on a failure pytest shows COLMAP's own log.
         overrides.update({"num_threads": "1", "verbose": "true"})
     req = runner.RunRequest(method=method, dataset="synthetic-forward", preset=preset, out_dir=tmp_path,
                             device="cpu", overrides=overrides)
