@@ -21,7 +21,7 @@ cv2 = pytest.importorskip("cv2")
 
 from harness.app import bench, runner  # noqa: E402
 from harness.app.commands import snapshot as snap  # noqa: E402
-from harness.app.recording import read_rrd_rows  # noqa: E402
+from harness.app.recording import Recorder, read_rrd_rows  # noqa: E402
 
 # pytest-xdist (--dist loadgroup, pyproject addopts): one headless viewer for the module, started once on one worker.
 pytestmark = pytest.mark.xdist_group("snapshot")
@@ -211,7 +211,6 @@ def test_metrics_plot_frames_the_whole_run(viewer, tmp_path):
 
     A series logged over the first 1000 of 6000 steps only, zigzagging 0 / 10 every step, must be drawn in the
     top of the plot's left part (the other series is flat at 0; the legend sits bottom left)."""
-    from harness.app.recording import Recorder
     from tests.test_recording import fake_scene
 
     rrd = tmp_path / "long.rrd"
