@@ -84,10 +84,11 @@ class NerfOptions(Options):
     width: int = option(64, "decoder (triplane / grid) or MLP width", minimum=1)
     depth: int = option(4, "mlp field only: hidden layers", minimum=1)
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
-    steps: int = option(6000, "training iterations", minimum=1)
-    # rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_SAMPLING): 1024 rays x (8
-    # stratified + 24 importance) samples in the box, 2048 x 16 stratified in ndc
-    n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box, 2048 in ndc)", minimum=1)
+    steps: int | None = option(None, "training iterations (none: auto, per field space: 6000 in the box, 12000 "
+                               "in ndc, whose rays carry half the samples; trainer.AUTO_SAMPLING)", minimum=1)
+    # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_SAMPLING): 6000 steps of
+    # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc
+    n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box and in ndc)", minimum=1)
     n_samples: int | None = option(None, "stratified samples per ray, one per equal bin of its interval (none: "
                                    "auto, 8 in the box, 16 in ndc)", minimum=1)
     n_importance: int | None = option(None, "more samples per ray drawn where a pass without gradients over the "
@@ -469,7 +470,7 @@ class NerfBase(Method):
         from methods.nerf.visual import log_render
 
         opts = self.options
-        steps = opts.steps
+        steps = trainer.steps  # resolved for the space (auto: trainer.AUTO_SAMPLING)
         sizes = inputs.sizes()
         world_from_norm = np.linalg.inv(norm_from_world)
         s = norm_from_world[0, 0]
@@ -547,9 +548,10 @@ class NerfBase(Method):
                 "psnr_per_view": psnrs}
 
 
-# tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px, 6000 steps, rays and samples per space as in
-# trainer.AUTO_SAMPLING, tri-planes 16..128, one torch thread); medium: 100 px, more samples and steps; paper: BARF's
-# own scale (MLP field, 400 px, 200k steps, GPU). Presets are partial overrides of NerfOptions' defaults.
+# tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px; steps, rays and samples per space as in
+# trainer.AUTO_SAMPLING: 6000 x 1024 rays in the box, 12000 x 1024 in ndc; tri-planes 16..128, one torch thread);
+# medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
+# partial overrides of NerfOptions' defaults.
 _MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
                lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen

@@ -35,18 +35,25 @@ from methods.nerf.rays import (camera_directions, importance_s, intersect_box, n
 from methods.nerf.render import composite, render_weights, sample_deltas
 
 
-# rays and samples for the config values left at None (auto), per field space; measured at the tiny preset (100 px,
-# 6000 steps, one core). box, lego from noise 0.15: 1024 rays x (8 stratified + 24 importance) gave 0.434 / 0.348
-# / 1.008 deg (seeds 0, 1, 2; seed 2 lost one camera), 1024 x 32 stratified 0.602 / 0.477, 2048 x 16 stratified
-# 0.845 (seed 0; the samples sat ~0.2 apart on a ray, about lego's finest parts). ndc, fern from identity: 2048 x 16
-# stratified 3.19 deg, but 1024 x (8 + 24) diverged (62.6 deg; synthetic-forward 3.89 -> 15.3 deg): 8 samples over
-# disparity [1, 0] are too few for the first pass to see a forward-facing scene's depths before the poses settle.
-AUTO_SAMPLING = {"box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24},
-                 "ndc": {"n_rays": 2048, "n_samples": 16, "n_importance": 0}}
+# rays, samples and steps for the config values left at None (auto), per field space; measured at the tiny preset
+# (100 px, one core). box, lego from noise 0.15, 6000 steps: 1024 rays x (8 stratified + 24 importance) gave 0.434
+# / 0.348 / 1.008 deg (seeds 0, 1, 2; seed 2 lost one camera), 1024 x 32 stratified 0.602 / 0.477, 2048 x 16
+# stratified 0.845 (seed 0; the samples sat ~0.2 apart on a ray, about lego's finest parts). ndc, fern from
+# identity: 2048 x 16 stratified 3.19 deg, but 1024 x (8 + 24) diverged (62.6 deg; synthetic-forward 3.89 -> 15.3
+# deg): 8 samples over disparity [1, 0] are too few for the first pass to see a forward-facing scene's depths
+# before the poses settle. Then, at the same number of ray-samples per run, fewer rays and more steps (2026-12-22,
+# fern / synthetic-forward from identity, rotation deg, seed 0): 2048 x 6000 3.21 / 3.56, 1024 x 12000 2.20 / 2.87,
+# 512 x 24000 1.30 / 2.42: from identity the poses gain from many small steps. But 512 rays lost a camera on
+# synthetic-forward seed 2 (80 deg, the others aligned 2.6: 24.0 overall; 1024 x 12000 3.37, 2048 x 6000 3.64) and,
+# with only the field's Adam fused (a rounding-level change), on seed 0 too (14.4); a likely reason, not isolated: ~25
+# rays per image and step give noisy pose gradients while every camera is still far from its pose. 1024 x 12000
+# takes the time of 2048 x 6000 (a step has a fixed cost; 512 x 24000 1.2x). methods/nerf/README.md has the table.
+AUTO_SAMPLING = {"box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000},
+                 "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000}}
 
 
 def resolve_sampling(config: dict, kind: str) -> dict:
-    """config with n_rays / n_samples / n_importance left at None (auto) set from AUTO_SAMPLING[kind]."""
+    """config with n_rays / n_samples / n_importance / steps left at None (auto) set from AUTO_SAMPLING[kind]."""
     return {**config, **{k: v for k, v in AUTO_SAMPLING[kind].items() if config.get(k) is None}}
 
 
@@ -81,7 +88,7 @@ class NerfTrainer:
         self.cfg = resolve_sampling(config, space.kind)
         self.device = torch.device(device)
         self.space = space
-        self.steps = int(config["steps"])
+        self.steps = int(self.cfg["steps"])
         self.refine_poses = refine_poses
         self.learn_focal = learn_focal
         self.coarse_to_fine = coarse_to_fine
@@ -103,6 +110,8 @@ class NerfTrainer:
                                      self.trans_scale).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
         self.background = 1.0 if config["white_background"] else None
+        # not fused=True: 1.0 against 3.0 ms a step on one core, but no end-to-end gain measurable, and the rounding
+        # change alone turned synthetic-forward from identity (tiny, seed 0) from 2.4 deg into a 14.4 deg failure
         self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
         pose_params = [self.poses.xi] + ([self.log_focal] if learn_focal else [])
         self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
