@@ -2,7 +2,7 @@
 time goes.
 
 Usage: .venv/bin/python benchmarks/nerf_speed.py [--steps 20] [--warmup 30] [--presets tiny,medium,paper]
-           [--methods barf] [--threads 1] [--set occupancy=true ...] [--profile]
+           [--methods barf] [--threads 1] [--set occupancy=true ...] [--profile] [--compile]
 One line per (method, preset): it/s and ray-samples/s (rays x samples per ray, n_samples + n_importance: what a
 step renders with gradients) over `steps` training steps, after `warmup` steps with every band open (an occupancy
 grid needs a field that has seen the images before it can cull anything), and the share of those samples the
@@ -43,6 +43,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="option overrides")
     ap.add_argument("--profile", action="store_true", help="also print the share of each phase of a step")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the field's forward (its compile time falls in the warm-up, printed)")
     ap.add_argument("--label", default="", help="a tag printed on each line (e.g. before / after)")
     ap.add_argument("--data", default=os.environ.get("HARNESS_DATA", "../shared/data"))
     args = ap.parse_args()
@@ -77,8 +79,12 @@ def main() -> None:
                              Space("box", m.options.bound), "cpu", 0, cls.refine_poses, cls.learn_focal,
                              cls.coarse_to_fine)
             tr.it = tr.steps  # all bands open (and any occupancy grid past its start): the steady-state cost
+            if args.compile:
+                tr.field.forward = torch.compile(tr.field.forward)
+            t_warm = time.perf_counter()
             for _ in range(args.warmup):
                 tr.step()
+            t_warm = time.perf_counter() - t_warm
             drawn0, evald0 = getattr(tr, "samples_drawn", 0), getattr(tr, "samples_evaluated", 0)
             prof = None
             if args.profile:
@@ -106,7 +112,8 @@ def main() -> None:
                     f"{ray_samples / dt / 1e3:7.0f} k ray-samples/s, evaluated {evaluated}")
             if prof is not None:
                 line += " | " + phase_shares(prof, dt)
-            print(line + f" (threads {torch.get_num_threads()}, load {os.getloadavg()[0]:.1f})", flush=True)
+            print(line + f" (warm-up {t_warm:.1f} s{', compiled' if args.compile else ''}, threads "
+                         f"{torch.get_num_threads()}, load {os.getloadavg()[0]:.1f})", flush=True)
 
 
 if __name__ == "__main__":
