@@ -211,6 +211,40 @@ def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
     assert 0.0 < tr.alpha() < tr.field.n_c2f  # half-way through the resolved run: bands still opening
 
 
+def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():
+    """balanced_images: per step each training image gets n // N or one more of the uniform rays and of the edge
+    rays (a held-out image none), an edge ray lands in the image it was drawn for, and inside an image the edge
+    rays still follow the gradient: on an image that is flat but for one bright square, edge rays fall on the
+    square's border far more often than its share of pixels. Without it the counts are random (multinomial)."""
+    n, h, w = 6, 16, 16
+    images = np.full((n, h, w, 3), 0.5, np.float32)
+    images[:, 6:10, 6:10] = 1.0  # gradient only around the square
+    train = np.array([1, 1, 0, 1, 1, 1], bool)
+    K = np.repeat(intrinsics_matrix(20.0, 20.0, 7.5, 7.5)[None], n, 0)
+    base = {"steps": 10, "n_rays": 103, "n_samples": 8, "grid_resolutions": [4, 8], "edge_fraction": 0.5}
+
+    def draws(balanced):
+        cfg = Barf.resolve("default", {**base, "balanced_images": balanced}).to_dict()
+        tr = NerfTrainer(cfg, images, K, orbit_poses(n), train, np.zeros(n, bool), Space("box", 1.5), "cpu", 0,
+                         True, False, True)
+        return [tr.sample_pixels(103) for _ in range(20)]
+
+    n_uniform = 103 - 52
+    border = np.zeros((h, w), bool)
+    border[4:12, 4:12] = True
+    border[7:9, 7:9] = False  # the square's inside is flat too
+    on_border = []
+    for idx, pix in draws(True):
+        idx, pix = idx.numpy(), pix.numpy()
+        for part in (slice(0, n_uniform), slice(n_uniform, None)):
+            counts = np.bincount(idx[part], minlength=n)
+            assert counts[2] == 0 and counts[train].max() - counts[train].min() <= 1
+        on_border.append(border.reshape(-1)[pix[n_uniform:]].mean())
+    assert np.mean(on_border) > 3 * border.mean()  # 0.23 of the pixels; measured 0.88
+    spread = [np.ptp(np.bincount(idx.numpy(), minlength=n)[train]) for idx, _ in draws(False)]
+    assert max(spread) > 2  # random images per ray: some steps are far from even
+
+
 def test_frozen_poses_do_not_move():
     tr = _tiny_trainer(refine=False, steps=3)
     before = tr.current_poses()

@@ -100,6 +100,8 @@ class NerfOptions(Options):
                                     maximum=1.0)
     edge_fraction: float = option(0.5, "share of rays drawn where the image has gradient (the pose signal), rest "
                                   "uniform", minimum=0.0, maximum=1.0)
+    balanced_images: bool = option(False, "every training image gets the same number of rays each step (+-1 in the "
+                                   "uniform and in the edge share), instead of a random image per ray")
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)

@@ -179,8 +179,12 @@ class NerfTrainer:
 
     def sample_pixels(self, R: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(image indices (R,), flat pixel indices (R,)): uniform over training images and pixels, with a
-        fraction `edge_fraction` drawn from the image-gradient distribution instead."""
+        fraction `edge_fraction` drawn from the image-gradient distribution instead. With `balanced_images`
+        every training image gets the same number of rays (+-1) in both parts: its edge rays come from its own
+        share of the gradient distribution, so an image with little texture is not starved."""
         n_edge = int(round(R * float(self.cfg.get("edge_fraction", 0.0)))) if self.edge_cdf is not None else 0
+        if self.cfg.get("balanced_images"):
+            return self._sample_pixels_balanced(R - n_edge, n_edge)
         pick = torch.randint(len(self.train_idx), (R - n_edge,), generator=self.gen, device=self.device)
         idx = self.train_idx[pick]
         pix = torch.randint(self.h * self.w, (R - n_edge,), generator=self.gen, device=self.device)
@@ -189,6 +193,32 @@ class NerfTrainer:
             flat = torch.searchsorted(self.edge_cdf, u).clamp_max(len(self.edge_cdf) - 1)
             idx = torch.cat([idx, flat // (self.h * self.w)])
             pix = torch.cat([pix, flat % (self.h * self.w)])
+        return idx, pix
+
+    def _cycle_images(self, n: int) -> torch.Tensor:
+        """n image indices cycling through the training images from a random one: each gets n // N or one more."""
+        n_train = len(self.train_idx)
+        start = torch.randint(n_train, (1,), generator=self.gen, device=self.device)
+        return self.train_idx[(torch.arange(n, device=self.device) + start) % n_train]
+
+    def _sample_pixels_balanced(self, n_uniform: int, n_edge: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """sample_pixels with balanced_images: n_uniform rays uniform in the pixels of cycled images, n_edge drawn
+        inside each cycled image's own span of the edge CDF (flat over image x pixel, so image i owns the span
+        [cdf[i HW - 1], cdf[(i + 1) HW - 1]])."""
+        hw = self.h * self.w
+        idx = self._cycle_images(n_uniform)
+        pix = torch.randint(hw, (n_uniform,), generator=self.gen, device=self.device)
+        if n_edge:
+            img = self._cycle_images(n_edge)
+            cdf = self.edge_cdf
+            lo = torch.where(img > 0, cdf[(img * hw - 1).clamp_min(0)], torch.zeros((), dtype=cdf.dtype,
+                                                                                     device=self.device))
+            hi = cdf[(img + 1) * hw - 1]
+            u = lo + torch.rand(n_edge, generator=self.gen, device=self.device, dtype=torch.float64) * (hi - lo)
+            flat = torch.searchsorted(cdf, u)
+            flat = torch.minimum(torch.maximum(flat, img * hw), (img + 1) * hw - 1)  # u == lo: its own first pixel
+            idx = torch.cat([idx, img])
+            pix = torch.cat([pix, flat % hw])
         return idx, pix
 
     # ---------------------------------------------------------------------------------------------
