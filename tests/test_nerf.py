@@ -188,11 +188,11 @@ def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
 
 
 def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
-    """steps / n_rays / n_samples / n_importance left at none resolve per field space; the ndc schedule trades rays
-    for steps (1024 x 12000 against the 2048 x 6000 it replaced) at the same rendered samples per run as the box's,
-    and a value that is set is kept. The trainer's schedule runs over the resolved steps."""
+    """steps / n_rays / n_samples / n_importance / balanced_images left at none resolve per field space; the ndc
+    schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it replaced) at the same rendered samples
+    per run as the box's, balances the images in ndc only, and a value that is set is kept. The trainer's schedule runs over the resolved steps."""
     cfg = Barf.resolve("default", {}).to_dict()
-    assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance"))
+    assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance", "balanced_images"))
     budget = {}
     for kind in ("box", "ndc"):
         r = resolve_sampling(cfg, kind)
@@ -200,6 +200,9 @@ def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
     assert budget["box"] == budget["ndc"] == 6000 * 2048 * 16
     assert AUTO_SAMPLING["ndc"]["steps"] > AUTO_SAMPLING["box"]["steps"]
     assert resolve_sampling({**cfg, "steps": 30, "n_rays": 7}, "ndc")["steps"] == 30
+    assert resolve_sampling(cfg, "ndc")["balanced_images"] is True
+    assert resolve_sampling(cfg, "box")["balanced_images"] is False
+    assert resolve_sampling({**cfg, "balanced_images": False}, "ndc")["balanced_images"] is False
     tiny = {**cfg, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}
     n, h, w = 4, 12, 12
     images = np.random.default_rng(0).uniform(0, 1, (n, h, w, 3)).astype(np.float32)

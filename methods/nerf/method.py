@@ -100,8 +100,9 @@ class NerfOptions(Options):
                                     maximum=1.0)
     edge_fraction: float = option(0.5, "share of rays drawn where the image has gradient (the pose signal), rest "
                                   "uniform", minimum=0.0, maximum=1.0)
-    balanced_images: bool = option(False, "every training image gets the same number of rays each step (+-1 in the "
-                                   "uniform and in the edge share), instead of a random image per ray")
+    balanced_images: bool | None = option(None, "every training image gets the same number of rays each step "
+                                          "(+-1 in the uniform and in the edge share), instead of a random image "
+                                          "per ray (none: auto, on in ndc, off in the box)")
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
@@ -553,9 +554,10 @@ class NerfBase(Method):
 # tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px; steps, rays and samples per space as in
 # trainer.AUTO_SAMPLING: 6000 x 1024 rays in the box, 12000 x 1024 in ndc; tri-planes 16..128, one torch thread);
 # medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
-# partial overrides of NerfOptions' defaults.
+# partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
+# sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only).
 _MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
-               lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0)
+               lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
@@ -566,7 +568,7 @@ _MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 
 # went 0.13 -> 0.12 deg instead of 0.13 -> 0.62).
 _REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_rays=2048, n_samples=32, n_importance=0,
                smooth_grad=True, steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3,
-               lr_pose_end=1e-5, pose_prior=10.0, ndc_density_scale=1.0)
+               lr_pose_end=1e-5, pose_prior=10.0, ndc_density_scale=1.0, balanced_images=False)
 # refine_rough: a rough init (degrees off, e.g. transnet's chain): 200 px, planes 32..256, a 10x larger pose lr,
 # translation steps as large as rotation steps (near = 1 units), no prior, a short warm-up and coarse-to-fine over
 # the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).
@@ -574,7 +576,7 @@ _REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256],
                      pose_prior=0.0, pose_warmup=0.1, c2f_end=0.6, pose_trans_scale=1.0)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, n_importance=0, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
-              c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0,
+              c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0, balanced_images=False,
               grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
 _PRESETS = {
     "default": {},

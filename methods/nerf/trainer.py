@@ -48,12 +48,20 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # with only the field's Adam fused (a rounding-level change), on seed 0 too (14.4); a likely reason, not isolated: ~25
 # rays per image and step give noisy pose gradients while every camera is still far from its pose. 1024 x 12000
 # takes the time of 2048 x 6000 (a step has a fixed cost; 512 x 24000 1.2x). methods/nerf/README.md has the table.
-AUTO_SAMPLING = {"box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000},
-                 "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000}}
+# balanced_images (every image the same rays per step), measured the same evening, rotation / translation x100 /
+# ate_rel from identity at 1024 x 12000: fern s0 2.20 / 10.1 / 0.025 -> 1.62 / 10.4 / 0.029, s1 1.87 / 8.8 / 0.023
+# -> 1.45 / 8.1 / 0.022; synthetic-forward s0 2.87 / 7.7 / 0.033 -> 2.57 / 6.9 / 0.027, s2 3.37 / 9.1 / 0.040 -> 2.65
+# / 7.1 / 0.028 (and at 512 x 24000 it kept seed 2's lost camera: 24.0 -> 2.45). But lego from noise 0.15 (box, 100
+# views) got worse: s0 0.434 -> 0.56 deg, s2 1.008 -> 7.16 (59 of 100 cameras above 5 deg). So on in ndc only.
+AUTO_SAMPLING = {
+    "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000, "balanced_images": False},
+    "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True},
+}
 
 
 def resolve_sampling(config: dict, kind: str) -> dict:
-    """config with n_rays / n_samples / n_importance / steps left at None (auto) set from AUTO_SAMPLING[kind]."""
+    """config with n_rays / n_samples / n_importance / steps / balanced_images left at None (auto) set from
+    AUTO_SAMPLING[kind]."""
     return {**config, **{k: v for k, v in AUTO_SAMPLING[kind].items() if config.get(k) is None}}
 
 
