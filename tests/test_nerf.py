@@ -190,7 +190,8 @@ def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
 def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
     """steps / n_rays / n_samples / n_importance / balanced_images left at none resolve per field space; the ndc
     schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it replaced) at the same rendered samples
-    per run as the box's, balances the images in ndc only, and a value that is set is kept. The trainer's schedule runs over the resolved steps."""
+    per run as the box's, balances the images in ndc only, and a value that is set is kept. The trainer's schedule
+    runs over the resolved steps."""
     cfg = Barf.resolve("default", {}).to_dict()
     assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance", "balanced_images"))
     budget = {}
@@ -232,7 +233,7 @@ def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_
                          True, False, True)
         return [tr.sample_pixels(103) for _ in range(20)]
 
-    n_uniform = 103 - 52
+    n_uniform = 103 - round(103 * 0.5)  # sample_pixels rounds the edge share; the uniform rays come first
     border = np.zeros((h, w), bool)
     border[4:12, 4:12] = True
     border[7:9, 7:9] = False  # the square's inside is flat too

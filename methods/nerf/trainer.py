@@ -212,21 +212,19 @@ class NerfTrainer:
     def _sample_pixels_balanced(self, n_uniform: int, n_edge: int) -> tuple[torch.Tensor, torch.Tensor]:
         """sample_pixels with balanced_images: n_uniform rays uniform in the pixels of cycled images, n_edge drawn
         inside each cycled image's own span of the edge CDF (flat over image x pixel, so image i owns the span
-        [cdf[i HW - 1], cdf[(i + 1) HW - 1]])."""
+        [bounds[i], bounds[i + 1]], bounds = (0, cdf[HW - 1], cdf[2 HW - 1], ...))."""
         hw = self.h * self.w
         idx = self._cycle_images(n_uniform)
         pix = torch.randint(hw, (n_uniform,), generator=self.gen, device=self.device)
         if n_edge:
             img = self._cycle_images(n_edge)
             cdf = self.edge_cdf
-            lo = torch.where(img > 0, cdf[(img * hw - 1).clamp_min(0)], torch.zeros((), dtype=cdf.dtype,
-                                                                                     device=self.device))
-            hi = cdf[(img + 1) * hw - 1]
+            bounds = torch.cat([cdf.new_zeros(1), cdf[hw - 1::hw]])
+            lo, hi = bounds[img], bounds[img + 1]
             u = lo + torch.rand(n_edge, generator=self.gen, device=self.device, dtype=torch.float64) * (hi - lo)
-            flat = torch.searchsorted(cdf, u)
-            flat = torch.minimum(torch.maximum(flat, img * hw), (img + 1) * hw - 1)  # u == lo: its own first pixel
+            flat = torch.clamp(torch.searchsorted(cdf, u), img * hw, (img + 1) * hw - 1)  # u == lo: its own pixel
             idx = torch.cat([idx, img])
-            pix = torch.cat([pix, flat % hw])
+            pix = torch.cat([pix, flat - img * hw])
         return idx, pix
 
     # ---------------------------------------------------------------------------------------------
