@@ -98,7 +98,7 @@ def main() -> None:
             dt = time.perf_counter() - t0
             if prof is not None:
                 prof.__exit__(None, None, None)
-            cfg = tr.cfg  # the rays and samples resolved for the box (trainer.AUTO_SAMPLING)
+            cfg = tr.cfg  # the rays and samples resolved for the box (trainer.AUTO_BY_SPACE)
             n_fine = int(cfg.get("n_importance") or 0)
             # the samples rendered with gradients (an importance pass's stratified samples are also rendered,
             # without gradients, first)

@@ -19,7 +19,7 @@ from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
 from methods.nerf.rays import (camera_directions, importance_s, intersect_box, ndc_from_points, pixel_grid, rays_world,
                                stratified_s, t_from_s)
 from methods.nerf.render import composite, sample_deltas
-from methods.nerf.trainer import AUTO_SAMPLING, NerfTrainer, Space, resolve_sampling
+from methods.nerf.trainer import AUTO_BY_SPACE, NerfTrainer, Space, resolve_auto
 
 
 
@@ -188,31 +188,39 @@ def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
 
 
 def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
-    """steps / n_rays / n_samples / n_importance / balanced_images left at none resolve per field space; the ndc
-    schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it replaced) at the same rendered samples
-    per run as the box's, balances the images in ndc only, and a value that is set is kept. The trainer's schedule
-    runs over the resolved steps."""
+    """steps / n_rays / n_samples / n_importance / balanced_images / lr_pose_end left at none resolve per field
+    space; the ndc schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it replaced) at the same
+    rendered samples per run as the box's, balances the images and decays the pose lr less in ndc only, and a
+    value that is set is kept. The trainer's schedule runs over the resolved steps and ends at the resolved lr."""
     cfg = Barf.resolve("default", {}).to_dict()
     assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance", "balanced_images"))
     budget = {}
     for kind in ("box", "ndc"):
-        r = resolve_sampling(cfg, kind)
+        r = resolve_auto(cfg, kind)
         budget[kind] = r["steps"] * r["n_rays"] * (r["n_samples"] + r["n_importance"])
     assert budget["box"] == budget["ndc"] == 6000 * 2048 * 16
-    assert AUTO_SAMPLING["ndc"]["steps"] > AUTO_SAMPLING["box"]["steps"]
-    assert resolve_sampling({**cfg, "steps": 30, "n_rays": 7}, "ndc")["steps"] == 30
-    assert resolve_sampling(cfg, "ndc")["balanced_images"] is True
-    assert resolve_sampling(cfg, "box")["balanced_images"] is False
-    assert resolve_sampling({**cfg, "balanced_images": False}, "ndc")["balanced_images"] is False
+    assert AUTO_BY_SPACE["ndc"]["steps"] > AUTO_BY_SPACE["box"]["steps"]
+    assert resolve_auto({**cfg, "steps": 30, "n_rays": 7}, "ndc")["steps"] == 30
+    assert resolve_auto(cfg, "ndc")["balanced_images"] is True
+    assert resolve_auto(cfg, "box")["balanced_images"] is False
+    assert resolve_auto({**cfg, "balanced_images": False}, "ndc")["balanced_images"] is False
+    # the pose lr decays 10x less in ndc (from identity the last common tilt still moves late), 100x in the box
+    assert cfg["lr_pose_end"] is None
+    assert resolve_auto(cfg, "ndc")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 10)
+    assert resolve_auto(cfg, "box")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 100)
+    assert resolve_auto({**cfg, "lr_pose_end": 1e-5}, "ndc")["lr_pose_end"] == 1e-5
     tiny = {**cfg, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}
     n, h, w = 4, 12, 12
     images = np.random.default_rng(0).uniform(0, 1, (n, h, w, 3)).astype(np.float32)
     K = np.repeat(intrinsics_matrix(20.0, 20.0, 5.5, 5.5)[None], n, 0)
     tr = NerfTrainer(tiny, images, K, orbit_poses(n), np.ones(n, bool), np.zeros(n, bool), Space("box", 1.5),
                      "cpu", 0, True, False, True)
-    assert tr.steps == AUTO_SAMPLING["box"]["steps"] and int(tr.cfg["n_rays"]) == 64
+    assert tr.steps == AUTO_BY_SPACE["box"]["steps"] and int(tr.cfg["n_rays"]) == 64
     tr.it = tr.steps // 2
     assert 0.0 < tr.alpha() < tr.field.n_c2f  # half-way through the resolved run: bands still opening
+    tr.it = tr.steps
+    tr._set_lr()
+    assert tr.opt_pose.param_groups[0]["lr"] == pytest.approx(AUTO_BY_SPACE["box"]["lr_pose_end"])
 
 
 def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():

@@ -85,8 +85,8 @@ class NerfOptions(Options):
     depth: int = option(4, "mlp field only: hidden layers", minimum=1)
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
     steps: int | None = option(None, "training iterations (none: auto, per field space: 6000 in the box, 12000 "
-                               "in ndc, whose rays carry half the samples; trainer.AUTO_SAMPLING)", minimum=1)
-    # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_SAMPLING): 6000 steps of
+                               "in ndc, whose rays carry half the samples; trainer.AUTO_BY_SPACE)", minimum=1)
+    # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_BY_SPACE): 6000 steps of
     # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc
     n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box and in ndc)", minimum=1)
     n_samples: int | None = option(None, "stratified samples per ray, one per equal bin of its interval (none: "
@@ -106,7 +106,9 @@ class NerfOptions(Options):
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
-    lr_pose_end: float = option(2e-4, "pose learning rate at the end", minimum=1e-12)
+    lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
+                                       "ndc, where the last common tilt of the orientations is still moving late; "
+                                       "trainer.AUTO_BY_SPACE)", minimum=1e-12)
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
@@ -329,8 +331,9 @@ class NerfBase(Method):
             world_from_norm = np.linalg.inv(norm_from_world)
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
             stats: dict = {"space": kind, "space_reason": why, "fix_first": bool(fixed.any()),
-                           # the rays and samples resolved for this space (auto: trainer.AUTO_SAMPLING)
+                           # the rays and samples resolved for this space (auto: trainer.AUTO_BY_SPACE)
                            **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance")},
+                           "lr_pose_end": float(trainer.cfg["lr_pose_end"]),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:
@@ -473,7 +476,7 @@ class NerfBase(Method):
         from methods.nerf.visual import log_render
 
         opts = self.options
-        steps = trainer.steps  # resolved for the space (auto: trainer.AUTO_SAMPLING)
+        steps = trainer.steps  # resolved for the space (auto: trainer.AUTO_BY_SPACE)
         sizes = inputs.sizes()
         world_from_norm = np.linalg.inv(norm_from_world)
         s = norm_from_world[0, 0]
@@ -552,7 +555,7 @@ class NerfBase(Method):
 
 
 # tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px; steps, rays and samples per space as in
-# trainer.AUTO_SAMPLING: 6000 x 1024 rays in the box, 12000 x 1024 in ndc; tri-planes 16..128, one torch thread);
+# trainer.AUTO_BY_SPACE: 6000 x 1024 rays in the box, 12000 x 1024 in ndc; tri-planes 16..128, one torch thread);
 # medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
 # sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only).

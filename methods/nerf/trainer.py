@@ -53,16 +53,28 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # -> 1.45 / 8.1 / 0.022; synthetic-forward s0 2.87 / 7.7 / 0.033 -> 2.57 / 6.9 / 0.027, s2 3.37 / 9.1 / 0.040 -> 2.65
 # / 7.1 / 0.028 (and at 512 x 24000 it kept seed 2's lost camera: 24.0 -> 2.45). But lego from noise 0.15 (box, 100
 # views) got worse: s0 0.434 -> 0.56 deg, s2 1.008 -> 7.16 (59 of 100 cameras above 5 deg). So on in ndc only.
-AUTO_SAMPLING = {
-    "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000, "balanced_images": False},
-    "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True},
+# lr_pose_end (2026-12-22, stop 23): from identity what is left after the run is mostly one common rotation of the
+# orientations against the centre layout, the same sign on every seed (synthetic-forward a pitch of +2.4..+3.6 deg,
+# fern -1..-2.4 deg), and it was still falling when the pose lr had decayed 100x (2e-4 at the end; the finest
+# levels open only for the last 20 % of the run). A 10x smaller decay (2e-3 at the end), rotation / translation
+# x100 / ate_rel at the ndc auto above: fern s0 1.62 / 10.4 / 0.029 -> 1.04 / 8.1 / 0.023, s1 1.45 / 8.1 / 0.022 ->
+# 1.39 / 7.1 / 0.019, s2 2.96 / 12.3 / 0.029 -> 2.72 / 11.1 / 0.026; synthetic-forward s0 2.57 / 6.9 / 0.027 ->
+# 2.22 / 6.0 / 0.025, s1 2.83 / 7.5 / 0.029 -> 2.33 / 6.2 / 0.027, s2 2.65 / 7.1 / 0.028 -> 2.08 / 5.6 / 0.019.
+# fern s0 at 1e-3 / 5e-3 / 2e-2 (no decay): 1.24 / 1.23 / 1.53 deg (late pose noise: rpe_rot 0.31 -> 0.70 deg
+# at 2e-2). In the box it lost a lego camera from noise 0.15 (s0 0.434 -> 1.275 deg, one camera at 55 deg; s2
+# 1.008 -> 0.543), so the box keeps 2e-4.
+AUTO_BY_SPACE = {
+    "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000, "balanced_images": False,
+            "lr_pose_end": 2e-4},
+    "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
+            "lr_pose_end": 2e-3},
 }
 
 
-def resolve_sampling(config: dict, kind: str) -> dict:
-    """config with n_rays / n_samples / n_importance / steps / balanced_images left at None (auto) set from
-    AUTO_SAMPLING[kind]."""
-    return {**config, **{k: v for k, v in AUTO_SAMPLING[kind].items() if config.get(k) is None}}
+def resolve_auto(config: dict, kind: str) -> dict:
+    """config with the options AUTO_BY_SPACE names (n_rays, n_samples, n_importance, steps, balanced_images,
+    lr_pose_end) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in that field space."""
+    return {**config, **{k: v for k, v in AUTO_BY_SPACE[kind].items() if config.get(k) is None}}
 
 
 def psnr_from_mse(mse: float) -> float:
@@ -93,7 +105,7 @@ class NerfTrainer:
                  train: np.ndarray, fixed: np.ndarray, space: Space, device: str, seed: int,
                  refine_poses: bool, learn_focal: bool, coarse_to_fine: bool,
                  pivot_depth: np.ndarray | None = None):
-        self.cfg = resolve_sampling(config, space.kind)
+        self.cfg = resolve_auto(config, space.kind)
         self.device = torch.device(device)
         self.space = space
         self.steps = int(self.cfg["steps"])
@@ -322,7 +334,7 @@ class NerfTrainer:
         depths while every camera sits at the first one (1024 x (8 + 24) from the start diverged on fern), so the
         weights it would follow are not there yet."""
         S = int(self.cfg["n_samples"])
-        n_fine = int(self.cfg["n_importance"])  # resolved (resolve_sampling): never None here
+        n_fine = int(self.cfg["n_importance"])  # resolved (resolve_auto): never None here
         if n_fine > 0 and self.it < float(self.cfg.get("importance_from", 0.0)) * self.steps:
             return S + n_fine, 0
         return S, n_fine
