@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.app import bench, registry, runner, tables
+from harness.app import bench, recording, registry, runner, tables
 from harness.core.errors import HarnessError
 
 PROJECT = Path(__file__).resolve().parents[1]
@@ -146,6 +146,10 @@ def small_tmpfs(tmp_path):
 
 def test_full_disk_leaves_previous_files_intact_and_no_orphans(toy, small_tmpfs, monkeypatch):
     monkeypatch.setattr(runner, "MIN_FREE_BYTES", 0)  # let the run start on the tiny disk, so the write fails
+    # Rerun's disconnect() on the full disk blocked for good in about 1 of 15 runs here: the recorder's close gives
+    # up after these limits (its own defaults, 120 + 30 s, are for real runs), and the run still fails in one line
+    monkeypatch.setattr(recording, "FLUSH_TIMEOUT_S", 10.0)
+    monkeypatch.setattr(recording, "DISCONNECT_TIMEOUT_S", 5.0)
     first = runner.run(_req(small_tmpfs, json_path=small_tmpfs / "also.json"))
     assert first["status"] == "ok"
     before = (small_tmpfs / "also.json").read_bytes()

@@ -84,6 +84,7 @@ import json
 import re
 import subprocess
 import sys
+import threading
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
@@ -96,6 +97,10 @@ JPEG_QUALITY = 85
 # the longest a flush of the recording may take (a healthy local disk needs well under a second for a run's few MB;
 # a full disk can leave Rerun's file sink unacknowledging, and an unlimited flush then hangs the run for good)
 FLUSH_TIMEOUT_S = 120.0
+# the longest the footer and the file's release may take after that flush: on a full disk Rerun's disconnect() has
+# been seen to block for good (about 1 in 15 of tests/test_faults.py's full-disk runs on a loaded CPU), so close()
+# waits for it this long in a helper thread and then gives up on the file (the runner removes it)
+DISCONNECT_TIMEOUT_S = 30.0
 # At most this many 2D views per blueprint tab (a 190-pair flow run would otherwise open 190 views).
 MAX_VIEWS_PER_TAB = 24
 # Frustum depth as a fraction of the RMS spread of the camera centres: visible, not overlapping.
@@ -481,17 +486,33 @@ class Recorder:
         """Send the final blueprint, flush, write the footer and release the file. Idempotent.
 
         Raises RuntimeError when the flush fails or does not finish within FLUSH_TIMEOUT_S (a full disk: Rerun's
-        file sink can stop acknowledging, and a flush without a limit then waits forever)."""
+        file sink can stop acknowledging, and a flush without a limit then waits forever), or when the footer and
+        release do not finish within DISCONNECT_TIMEOUT_S more (the helper thread doing them is left behind)."""
         if self._stream is None:
             return
         stream, self._stream = self._stream, None
-        try:
-            if self._blueprint:
-                self._send_blueprint(stream)
-            stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        finally:
-            # disconnect() finalises file sinks (writes the RRD footer) and closes the file.
-            stream.disconnect()
+        failures: list[BaseException] = []
+
+        def finish() -> None:
+            try:
+                if self._blueprint:
+                    self._send_blueprint(stream)
+                stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except BaseException as exc:  # handed to the caller's thread below
+                failures.append(exc)
+            finally:
+                # disconnect() finalises file sinks (writes the RRD footer) and closes the file.
+                stream.disconnect()
+
+        # a daemon thread: one stuck in Rerun's disconnect must not keep the process alive
+        worker = threading.Thread(target=finish, name="recording-close", daemon=True)
+        worker.start()
+        worker.join(FLUSH_TIMEOUT_S + DISCONNECT_TIMEOUT_S)
+        if worker.is_alive():
+            raise RuntimeError(f"Rerun did not finish the recording within {FLUSH_TIMEOUT_S + DISCONNECT_TIMEOUT_S:.0f}"
+                               " s (its file sink stopped: a full disk?)")
+        if failures:
+            raise failures[0]
 
     def __enter__(self) -> Recorder:
         return self
