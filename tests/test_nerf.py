@@ -188,17 +188,26 @@ def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
 
 
 def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
-    """steps / n_rays / n_samples / n_importance / balanced_images / lr_pose_end left at none resolve per field
-    space; the ndc schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it replaced) at the same
-    rendered samples per run as the box's, balances the images and decays the pose lr less in ndc only, and a
-    value that is set is kept. The trainer's schedule runs over the resolved steps and ends at the resolved lr."""
+    """steps / n_rays / n_samples / n_importance / balanced_images / lr_pose_end / n_samples_late left at none
+    resolve per field space; the ndc schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it
+    replaced) at the box's rendered samples per run in its first half and twice the samples a ray in its second,
+    balances the images and decays the pose lr less in ndc only, and a value that is set is kept (a set n_samples
+    turns the late samples off). The trainer's schedule runs over the resolved steps and ends at the resolved lr."""
     cfg = Barf.resolve("default", {}).to_dict()
-    assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance", "balanced_images"))
+    assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance", "balanced_images",
+                                        "n_samples_late"))
     budget = {}
     for kind in ("box", "ndc"):
         r = resolve_auto(cfg, kind)
-        budget[kind] = r["steps"] * r["n_rays"] * (r["n_samples"] + r["n_importance"])
-    assert budget["box"] == budget["ndc"] == 6000 * 2048 * 16
+        late = r["n_samples_late"] or r["n_samples"]
+        per_ray = (1 - r["samples_late_from"]) * late + r["samples_late_from"] * r["n_samples"]
+        budget[kind] = r["steps"] * r["n_rays"] * (per_ray + r["n_importance"])
+    assert budget["box"] == 6000 * 2048 * 16
+    assert budget["ndc"] == pytest.approx(1.5 * budget["box"])
+    assert resolve_auto(cfg, "ndc")["n_samples_late"] == 2 * resolve_auto(cfg, "ndc")["n_samples"]
+    assert resolve_auto(cfg, "box")["n_samples_late"] == 0
+    assert resolve_auto({**cfg, "n_samples": 64}, "ndc")["n_samples_late"] == 0
+    assert resolve_auto({**cfg, "n_samples": 64, "n_samples_late": 96}, "ndc")["n_samples_late"] == 96
     assert AUTO_BY_SPACE["ndc"]["steps"] > AUTO_BY_SPACE["box"]["steps"]
     assert resolve_auto({**cfg, "steps": 30, "n_rays": 7}, "ndc")["steps"] == 30
     assert resolve_auto(cfg, "ndc")["balanced_images"] is True
@@ -658,18 +667,24 @@ def test_importance_sampling_finds_the_surface_that_stratified_samples_blur():
     assert err_importance < 0.3 * err_stratified, (err_importance, err_stratified)
 
 
+def _ball_depth_at_step(tr, it, **cfg):
+    """Depths (H * W,) of every pixel of tr's images (pixel k of image k mod N) at step `it` with cfg merged into
+    tr's config, jittered (perturb) from one fixed draw so that two configs compare sample for sample."""
+    tr.cfg, tr.it = {**tr.cfg, **cfg}, it
+    tr.gen.manual_seed(3)
+    idx = torch.arange(tr.h * tr.w) % tr.n
+    pix = torch.arange(tr.h * tr.w)
+    return tr.render_rays(tr.uv[pix], idx, tr.poses(idx), tr.intrinsics(idx), True, 1.0)["depth"]
+
+
 def test_importance_from_samples_all_stratified_before_and_follows_the_weights_after():
     # importance_from=0.5 of 10 steps: at step 4 a ray's 8 + 24 samples are 32 stratified (the same depths as
     # n_samples=32 with the same draws); at step 5 the 24 follow the first pass, as with importance_from=0
     tr = _tiny_trainer(steps=10)
     tr.field = _BallField()
-    idx = torch.arange(tr.h * tr.w) % tr.n
-    pix = torch.arange(tr.h * tr.w)
 
     def render(it, **cfg):
-        tr.cfg, tr.it = {**tr.cfg, **cfg}, it
-        tr.gen.manual_seed(3)
-        return tr.render_rays(tr.uv[pix], idx, tr.poses(idx), tr.intrinsics(idx), True, 1.0)["depth"]
+        return _ball_depth_at_step(tr, it, **cfg)
 
     switched = {"n_samples": 8, "n_importance": 24, "importance_from": 0.5}
     before = render(4, **switched)
@@ -679,6 +694,27 @@ def test_importance_from_samples_all_stratified_before_and_follows_the_weights_a
     assert tr.samples_per_ray() == (8, 24)
     assert torch.equal(after, render(5, n_samples=8, n_importance=24, importance_from=0.0))
     assert not torch.equal(before, after)
+
+
+def test_n_samples_late_takes_over_from_samples_late_from_and_not_before():
+    # n_samples_late=32 from 0.5 of 10 steps: step 4 renders as n_samples=8 alone, step 5 as n_samples=32 (the
+    # same draws), and the finer quadrature is nearer a dense render's depth on the ball
+    tr = _tiny_trainer(steps=10)
+    tr.field = _BallField()
+
+    def render(it, **cfg):
+        return _ball_depth_at_step(tr, it, n_importance=0, **cfg)
+
+    late = {"n_samples": 8, "n_samples_late": 32, "samples_late_from": 0.5}
+    before = render(4, **late)
+    assert tr.samples_per_ray() == (8, 0)
+    assert torch.equal(before, render(4, n_samples=8, n_samples_late=0))
+    after = render(5, **late)
+    assert tr.samples_per_ray() == (32, 0)
+    assert torch.equal(after, render(5, n_samples=32, n_samples_late=0))
+    dense = render(5, n_samples=1024, n_samples_late=0)
+    hit = dense > 0
+    assert (after - dense)[hit].abs().mean() < (before - dense)[hit].abs().mean()
 
 
 def test_rays_that_miss_the_box_have_no_depth():

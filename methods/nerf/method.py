@@ -85,9 +85,11 @@ class NerfOptions(Options):
     depth: int = option(4, "mlp field only: hidden layers", minimum=1)
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
     steps: int | None = option(None, "training iterations (none: auto, per field space: 6000 in the box, 12000 "
-                               "in ndc, whose rays carry half the samples; trainer.AUTO_BY_SPACE)", minimum=1)
+                               "in ndc, whose rays carry 16 stratified samples (32 from half-way) against the "
+                               "box's 8 + 24; trainer.AUTO_BY_SPACE)", minimum=1)
     # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_BY_SPACE): 6000 steps of
-    # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc
+    # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc (32 from
+    # half-way: n_samples_late)
     n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box and in ndc)", minimum=1)
     n_samples: int | None = option(None, "stratified samples per ray, one per equal bin of its interval (none: "
                                    "auto, 8 in the box, 16 in ndc)", minimum=1)
@@ -98,6 +100,12 @@ class NerfOptions(Options):
                                     "samples are all stratified (no first pass), after which n_importance of "
                                     "them follow the first pass's weights; 0: from the start", minimum=0.0,
                                     maximum=1.0)
+    n_samples_late: int | None = option(None, "> 0: from `samples_late_from` (fraction of the run) on, rays carry "
+                                        "this many stratified samples instead of n_samples (a finer quadrature "
+                                        "once the poses have found their basin); 0: off; none: auto, 32 in ndc "
+                                        "when n_samples is auto too, else off", minimum=0)
+    samples_late_from: float = option(0.5, "fraction of the run where n_samples_late takes over", minimum=0.0,
+                                      maximum=1.0)
     edge_fraction: float = option(0.5, "share of rays drawn where the image has gradient (the pose signal), rest "
                                   "uniform", minimum=0.0, maximum=1.0)
     balanced_images: bool | None = option(None, "every training image gets the same number of rays each step "
@@ -332,7 +340,8 @@ class NerfBase(Method):
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
             stats: dict = {"space": kind, "space_reason": why, "fix_first": bool(fixed.any()),
                            # the rays and samples resolved for this space (auto: trainer.AUTO_BY_SPACE)
-                           **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance")},
+                           **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance",
+                                                                 "n_samples_late")},
                            "lr_pose_end": float(trainer.cfg["lr_pose_end"]),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}

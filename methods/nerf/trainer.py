@@ -63,18 +63,28 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # fern s0 at 1e-3 / 5e-3 / 2e-2 (no decay): 1.24 / 1.23 / 1.53 deg (late pose noise: rpe_rot 0.31 -> 0.70 deg
 # at 2e-2). In the box it lost a lego camera from noise 0.15 (s0 0.434 -> 1.275 deg, one camera at 55 deg; s2
 # 1.008 -> 0.543), so the box keeps 2e-4.
+# n_samples_late (stop 23): that common tilt is a bias of the photometric optimum at 16 samples a ray, not of the
+# optimisation or the resolution: from the exact poses (synthetic-forward, every camera free) the poses drift to
+# 2.10 deg (pitch +2.0) at 100 px and 2.31 at 200 px, but to 0.81 deg (pitch +0.76) with 32 samples. 32 from the
+# start is unsafe from identity (synthetic-forward s1 lost cameras: 21.5 deg), so rays switch from 16 to 32 at half
+# the run: fern s0-s2 1.04 / 1.39 / 2.72 -> 0.73 / 0.92 / 2.50 deg, synthetic-forward 2.22 / 2.33 / 2.08 -> 1.21 / 1.30
+# / 1.24, translation and ate_rel down on all six, ~1.3x the time.
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000, "balanced_images": False,
-            "lr_pose_end": 2e-4},
+            "lr_pose_end": 2e-4, "n_samples_late": 0},
     "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
-            "lr_pose_end": 2e-3},
+            "lr_pose_end": 2e-3, "n_samples_late": 32},
 }
 
 
 def resolve_auto(config: dict, kind: str) -> dict:
     """config with the options AUTO_BY_SPACE names (n_rays, n_samples, n_importance, steps, balanced_images,
-    lr_pose_end) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in that field space."""
-    return {**config, **{k: v for k, v in AUTO_BY_SPACE[kind].items() if config.get(k) is None}}
+    lr_pose_end, n_samples_late) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in
+    that field space. n_samples_late's auto belongs to the auto n_samples: with n_samples set, it is off."""
+    resolved = {**config, **{k: v for k, v in AUTO_BY_SPACE[kind].items() if config.get(k) is None}}
+    if config.get("n_samples_late") is None and config.get("n_samples") is not None:
+        resolved["n_samples_late"] = 0
+    return resolved
 
 
 def psnr_from_mse(mse: float) -> float:
@@ -332,8 +342,12 @@ class NerfTrainer:
         """(stratified, importance) samples per ray at this step. Before `importance_from` (fraction of the run)
         all n_samples + n_importance are stratified: from identity in ndc the first pass cannot see the scene's
         depths while every camera sits at the first one (1024 x (8 + 24) from the start diverged on fern), so the
-        weights it would follow are not there yet."""
+        weights it would follow are not there yet. From `samples_late_from` on, n_samples_late (> 0) replaces
+        n_samples."""
         S = int(self.cfg["n_samples"])
+        late = int(self.cfg.get("n_samples_late") or 0)
+        if late > 0 and self.it >= float(self.cfg.get("samples_late_from", 0.5)) * self.steps:
+            S = late
         n_fine = int(self.cfg["n_importance"])  # resolved (resolve_auto): never None here
         if n_fine > 0 and self.it < float(self.cfg.get("importance_from", 0.0)) * self.steps:
             return S + n_fine, 0
