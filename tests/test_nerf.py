@@ -187,7 +187,7 @@ def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
     assert tr.log_focal.grad is not None and tr.log_focal.grad.abs() > 0
 
 
-def test_auto_steps_and_rays_give_every_space_the_same_ray_samples_per_run():
+def test_auto_steps_rays_and_samples_resolve_per_field_space():
     """steps / n_rays / n_samples / n_importance / balanced_images / lr_pose_end / n_samples_late left at none
     resolve per field space; the ndc schedule trades rays for steps (1024 x 12000 against the 2048 x 6000 it
     replaced) at the box's rendered samples per run in its first half and twice the samples a ray in its second,
