@@ -54,12 +54,12 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # / 7.1 / 0.028 (and at 512 x 24000 it kept seed 2's lost camera: 24.0 -> 2.45). But lego from noise 0.15 (box, 100
 # views) got worse: s0 0.434 -> 0.56 deg, s2 1.008 -> 7.16 (59 of 100 cameras above 5 deg). So on in ndc only.
 # lr_pose_end (2026-12-22, stop 23): from identity what is left after the run is mostly one common rotation of the
-# orientations against the centre layout, the same sign on every seed (synthetic-forward a pitch of +2.4..+3.6 deg,
+# orientations against the centre layout, the same sign on every seed (synthetic-forward a pitch of +2.2..+3.6 deg,
 # fern -1..-2.4 deg), and it was still falling when the pose lr had decayed 100x (2e-4 at the end; the finest
 # levels open only for the last 20 % of the run). A 10x smaller decay (2e-3 at the end), rotation / translation
 # x100 / ate_rel at the ndc auto above: fern s0 1.62 / 10.4 / 0.029 -> 1.04 / 8.1 / 0.023, s1 1.45 / 8.1 / 0.022 ->
 # 1.39 / 7.1 / 0.019, s2 2.96 / 12.3 / 0.029 -> 2.72 / 11.1 / 0.026; synthetic-forward s0 2.57 / 6.9 / 0.027 ->
-# 2.22 / 6.0 / 0.025, s1 2.83 / 7.5 / 0.029 -> 2.33 / 6.2 / 0.027, s2 2.65 / 7.1 / 0.028 -> 2.08 / 5.6 / 0.019.
+# 2.22 / 6.0 / 0.025, s1 2.83 / 7.5 / 0.029 -> 2.33 / 6.2 / 0.027, s2 2.65 / 7.1 / 0.028 -> 2.08 / 5.6 / 0.020.
 # fern s0 at 1e-3 / 5e-3 / 2e-2 (no decay): 1.24 / 1.23 / 1.53 deg (late pose noise: rpe_rot 0.31 -> 0.70 deg
 # at 2e-2). In the box it lost a lego camera from noise 0.15 (s0 0.434 -> 1.275 deg, one camera at 55 deg; s2
 # 1.008 -> 0.543), so the box keeps 2e-4.
