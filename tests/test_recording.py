@@ -471,6 +471,54 @@ def test_time_panel_is_bound_to_a_timeline_with_data(tmp_path):
         assert rec.timeline() == "frame"
 
 
+def _views(container) -> list:
+    """(container name, view class name, view name, origin, contents) of every view under a blueprint container."""
+    out = []
+    for item in getattr(container, "contents", None) or []:
+        if hasattr(item, "origin"):
+            out.append((getattr(container, "name", None), type(item).__name__, item.name, item.origin, item.contents))
+        else:
+            out.extend(_views(item))
+    return out
+
+
+def test_each_metric_gets_a_plot_of_its_own():
+    """One time-series view per scalar (each its own y axis): the probe's pose errors under the comparison, the
+    method's own in a `metrics` tab; with no probe, the method's under the comparison. An overlay plots each metric
+    once, with every method's series in it."""
+    from harness.app.recording import comparison_blueprint
+
+    def plots(bp):
+        return {v[2]: (v[0], v[3], v[4]) for v in _views(bp.root_container) if v[1] == "TimeSeriesView"}
+
+    single = plots(comparison_blueprint(["barf"], reference=True,
+                                        metrics=["loss", "psnr_train", "eval/barf_rot_deg", "eval/barf_trans_x100"]))
+    assert single == {"eval/barf_rot_deg": ("pose error", "metrics/eval/barf_rot_deg", "$origin/**"),
+                      "eval/barf_trans_x100": ("pose error", "metrics/eval/barf_trans_x100", "$origin/**"),
+                      "loss": ("metrics", "metrics/loss", "$origin/**"),
+                      "psnr_train": ("metrics", "metrics/psnr_train", "$origin/**")}
+    no_probe = plots(comparison_blueprint(["sfm"], reference=False, metrics=["ba_cost", "n_points"]))
+    assert set(no_probe) == {"ba_cost", "n_points"} and {v[0] for v in no_probe.values()} == {"metrics"}
+    overlay = plots(comparison_blueprint(["sfm", "colmap"], reference=True, metrics=["reproj_error_px"],
+                                         overlay=True))
+    assert overlay == {"reproj_error_px": ("metrics", "metrics",
+                                           ["+ metrics/sfm/reproj_error_px", "+ metrics/colmap/reproj_error_px"])}
+    assert not plots(comparison_blueprint(["sfm"], reference=True, metrics=[]))
+
+
+def test_recorder_lays_out_the_metrics_it_logged(tmp_path):
+    """The blueprint sent at close has a plot for each name log_scalar got, in first-logged order."""
+    scene = fake_scene(n=3)
+    with Recorder(tmp_path / "run.rrd", method="barf") as rec:
+        rec.log_scene(scene)
+        for step in range(3):
+            rec.set_step(step)
+            rec.log_scalar("loss", 1.0 / (step + 1))
+            rec.log_scalar("eval/barf_rot_deg", 3.0 - step)
+        names = [v[2] for v in _views(rec.build_blueprint().root_container) if v[1] == "TimeSeriesView"]
+    assert names == ["eval/barf_rot_deg", "loss"]
+
+
 def test_view_geometry():
     from harness.app.recording import frustum_strips, points_near_cameras, view_eye
 

@@ -207,10 +207,11 @@ def test_a_view_prefix_must_name_one_view():
 
 
 def test_metrics_plot_frames_the_whole_run(viewer, tmp_path):
-    """The metrics plot opens on every step, not on the last ~1000 at the cursor (Rerun's own default framing).
+    """A metric's plot opens on every step, not on the last ~1000 at the cursor (Rerun's own default framing), nor
+    on the steps its own series covers.
 
-    A series logged over the first 1000 of 6000 steps only, zigzagging 0 / 10 every step, must be drawn in the
-    top of the plot's left part (the other series is flat at 0; the legend sits bottom left)."""
+    A series ramping 0 -> 10 over the first 1000 of 6000 steps only (another metric runs over every step) must end
+    near the top a sixth of the way across its plot, and leave the rest of the plot empty."""
     from tests.test_recording import fake_scene
 
     rrd = tmp_path / "long.rrd"
@@ -220,8 +221,10 @@ def test_metrics_plot_frames_the_whole_run(viewer, tmp_path):
             rec.set_step(s)
             rec.log_scalar("flat", 0.0)
             if s < 1000:
-                rec.log_scalar("early", 10.0 * ((s // 5) % 2))
-    plot = _image(snap.take_snapshot([rrd], tmp_path / "metrics.png", view="metrics"))
+                rec.log_scalar("early", s / 100.0)
+    plot = _image(snap.take_snapshot([rrd], tmp_path / "metrics.png", view="early"))
     h, w = plot.shape[:2]
-    top_left = plot[int(0.15 * h):int(0.45 * h), int(0.08 * w):int(0.14 * w)]
-    assert _drawn_fraction(top_left) > 0.2, f"the early steps are not in the plot ({_drawn_fraction(top_left):.3f})"
+    ramp_top = plot[int(0.02 * h):int(0.30 * h), int(0.10 * w):int(0.26 * w)]
+    rest = plot[int(0.05 * h):int(0.85 * h), int(0.40 * w):int(0.97 * w)]
+    assert _drawn_fraction(ramp_top) > 0.002, f"the early steps are not in the plot ({_drawn_fraction(ramp_top):.4f})"
+    assert _drawn_fraction(rest) < 0.0005, f"the plot does not span the whole run ({_drawn_fraction(rest):.4f})"

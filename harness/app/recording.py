@@ -454,6 +454,7 @@ class Recorder:
         self._time: set[str] = set()  # timelines set so far (set_time is sticky)
         self._data_timelines: set[str] = set()  # timelines something temporal was logged on
         self._metric_timelines: set[str] = set()
+        self._metric_names: list[str] = []  # log_scalar names (without metrics/ and the overlay's method), in order
         self._camera_timelines: set[str] = set()  # timelines the method's own log_cameras calls were on
         self._has_documents = False
         if self.path is None:
@@ -810,6 +811,8 @@ class Recorder:
             return
         entity = f"metrics/{self.method}/{name}" if self.overlay else f"metrics/{name}"
         self._metric_timelines |= self._time
+        if name not in self._metric_names:
+            self._metric_names.append(name)
         self._log(entity, self._rr.Scalars(float(value)))
 
     def log_text(self, message: str, level: str = "INFO") -> None:
@@ -901,14 +904,16 @@ class Recorder:
         """The default blueprint for what has been logged so far (rerun.blueprint.Blueprint).
 
         Left: the comparison (reference and aligned estimate; the method's own frame where there is no reference)
-        above the scores and, when the chosen timeline has metrics, their time series. Right: tabs with the
-        method's own frame, the images and the families' views, the log and the config. The time panel is bound to
+        above the scores and, when the chosen timeline has metrics, the probe's pose-error plots. Right: tabs with
+        the method's own frame, the images and the families' views, the method's own metrics (one plot each), the
+        log and the config. The time panel is bound to
         `timeline()` (never to a timeline without data)."""
         timeline = self.timeline()
         return comparison_blueprint([self.method], reference=self._reference is not None, eye=self._eye,
                                     raw_eyes={self.method: self._raw_eye},
                                     views=self._views, views3d=self._views3d, documents=self._has_documents,
-                                    timeline=timeline, metrics=timeline in self._metric_timelines,
+                                    timeline=timeline,
+                                    metrics=self._metric_names if timeline in self._metric_timelines else [],
                                     overlay=self.overlay)
 
     def _send_blueprint(self, stream: Any = None) -> None:
@@ -916,6 +921,27 @@ class Recorder:
         if stream is None or not self._blueprint:
             return
         stream.send_blueprint(self.build_blueprint(), make_active=True, make_default=True)
+
+
+def _metric_grid(metrics: list[str], methods: list[str] | None, name: str) -> Any:
+    """A grid of time-series views, one per scalar name: each metric on a y axis of its own (on one shared axis a
+    translation error near 300 x100 at the start flattened a loss near 0.01 and every other curve to a line).
+    methods: the overlay's method entity parts (one series per method in each plot), None for a single run."""
+    import rerun.blueprint as rrb
+
+    # The whole run on the x axis. Left to the viewer (Rerun 0.41), a plot opens on about the last 1000 steps at
+    # the time cursor (a 12000-step run showed 11000-12600); an independent axis with infinite bounds frames every
+    # step (tests/test_snapshot.py::test_metrics_plot_frames_the_whole_run).
+    whole_run = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    views = []
+    for metric in metrics:
+        where = ({"origin": f"metrics/{metric}"} if methods is None else
+                 {"origin": "metrics", "contents": [f"+ metrics/{m}/{metric}" for m in methods]})
+        views.append(rrb.TimeSeriesView(**where, name=metric,
+                                        axis_x=rrb.TimeAxis(link="Independent", view_range=whole_run),
+                                        # one series a plot: the title names it; the overlay's legend names methods
+                                        plot_legend=rrb.PlotLegend(visible=methods is not None)))
+    return rrb.Grid(contents=views, name=name)
 
 
 def _eye_controls(eye: dict | None) -> Any:
@@ -942,13 +968,16 @@ def _line_grid(eye: dict | None) -> Any:
 def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | None = None,
                          raw_eyes: dict[str, dict | None] | None = None,
                          views: dict[str, list[str]] | None = None, views3d: dict[str, list[str]] | None = None,
-                         documents: bool = True, timeline: str | None = None, metrics: bool = True,
+                         documents: bool = True, timeline: str | None = None, metrics: list[str] | None = None,
                          overlay: bool = False) -> Any:
     """The layout of one run (or of a bench's runs overlaid: several `methods`, overlay=True), see build_blueprint.
 
     eye: view_eye() of the reference cameras (None: the viewer frames the view itself); raw_eyes: per method, the
     view_eye() of its own-frame view (from its final estimate); views / views3d: 2D and
-    extra 3D view origins per tab; documents: show config and summary; timeline: what the time panel binds to."""
+    extra 3D view origins per tab; documents: show config and summary; timeline: what the time panel binds to;
+    metrics: the scalar names logged on that timeline (log_scalar's, e.g. "loss", "eval/barf_rot_deg"), one plot
+    each: the probe's pose errors (eval/...) under the comparison, the method's own in a "metrics" tab (under the
+    comparison when there is no probe)."""
     import rerun.blueprint as rrb
 
     names = [entity_part(m) for m in methods]
@@ -965,13 +994,12 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
     bottom: list[Any] = []
     if documents:
         bottom += [rrb.TextDocumentView(origin=o, name="scores" if len(summaries) == 1 else o) for o in summaries]
-    if metrics:
-        # The whole run on the x axis. Left to the viewer (Rerun 0.41), the plot opens on about the last 1000 steps
-        # at the time cursor (a 12000-step run showed 11000-12600); an independent axis with infinite bounds
-        # frames every step (tests/test_snapshot.py::test_metrics_plot_frames_the_whole_run).
-        whole_run = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
-        bottom.append(rrb.TimeSeriesView(origin="metrics", name="metrics",
-                                         axis_x=rrb.TimeAxis(link="Independent", view_range=whole_run)))
+    probe = [n for n in metrics or [] if n.startswith("eval/")]
+    own = [n for n in metrics or [] if not n.startswith("eval/")]
+    if not probe:
+        probe, own = own, []
+    if probe:
+        bottom.append(_metric_grid(probe, names if overlay else None, "pose error" if own else "metrics"))
     left = rrb.Vertical(main, rrb.Horizontal(contents=bottom), row_shares=[3, 1]) if bottom else main
     tabs: list[Any] = list(side)
     for tab, origins in (views or {}).items():
@@ -979,6 +1007,8 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
                              name=tab))
     for tab, origins in (views3d or {}).items():
         tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in origins], name=tab))
+    if own:
+        tabs.append(_metric_grid(own, names if overlay else None, "metrics"))
     tabs.append(rrb.TextLogView(origin="log", name="log"))
     if documents:
         tabs.append(rrb.TextDocumentView(origin="config", name="config"))

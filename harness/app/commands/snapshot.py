@@ -301,7 +301,7 @@ def bench_blueprint(runs: list[dict]) -> Any:
     per method, the 2D views the recordings have, the metrics and every method's scores."""
     import numpy as np
 
-    from harness.app.recording import RAW_VIEW_SPREADS, comparison_blueprint, read_rrd_rows, view_eye
+    from harness.app.recording import RAW_VIEW_SPREADS, comparison_blueprint, entity_part, read_rrd_rows, view_eye
 
     methods = list(dict.fromkeys(str(r["method"]) for r in runs))
     eye, reference, raw_eyes = None, False, {}
@@ -318,13 +318,14 @@ def bench_blueprint(runs: list[dict]) -> Any:
                                                     look_ahead=False)
     entities: set[str] = set()
     timelines: set[str] = set()
-    metric_timelines: set[str] = set()
+    metric_timelines: dict[str, set[str]] = {}  # metric name (metrics/<method>/<name>) -> its timelines
     for run in runs:
         for entity, rows in read_rrd_rows(run["recording"]).items():
             entities.add(entity)
             timelines |= set(rows) - {"static", "log_time"}
-            if entity.startswith("metrics/"):
-                metric_timelines |= set(rows) - {"static", "log_time"}
+            parts = entity.split("/", 2)
+            if parts[0] == "metrics" and len(parts) == 3 and parts[1] in {entity_part(m) for m in methods}:
+                metric_timelines.setdefault(parts[2], set()).update(set(rows) - {"static", "log_time"})
     views: dict[str, list[str]] = {}
     for entity in sorted(entities, key=_natural):
         parts = entity.split("/")
@@ -338,7 +339,8 @@ def bench_blueprint(runs: list[dict]) -> Any:
     timeline = "frame" if "frame" in timelines else ("step" if "step" in timelines else None)
     return comparison_blueprint(methods, reference=reference, eye=eye, raw_eyes=raw_eyes, views=views,
                                 views3d={k: v for k, v in views3d.items() if v}, documents=True, timeline=timeline,
-                                metrics=timeline in metric_timelines, overlay=True)
+                                metrics=[m for m, tl in sorted(metric_timelines.items(), key=lambda kv: _natural(kv[0]))
+                                         if timeline in tl], overlay=True)
 
 
 def bench_views(folder: Path, out_dir: Path) -> list[Path]:
