@@ -228,3 +228,46 @@ def test_metrics_plot_frames_the_whole_run(viewer, tmp_path):
     rest = plot[int(0.05 * h):int(0.85 * h), int(0.40 * w):int(0.97 * w)]
     assert _drawn_fraction(ramp_top) > 0.002, f"the early steps are not in the plot ({_drawn_fraction(ramp_top):.4f})"
     assert _drawn_fraction(rest) < 0.0005, f"the plot does not span the whole run ({_drawn_fraction(rest):.4f})"
+
+
+def test_a_missed_shot_leaves_no_notice_in_the_picture(viewer, tmp_path):
+    """A view behind a tab is "not found" until painted; each miss puts a notice over the view for some seconds,
+    the same in every frame, so the shot must wait it out rather than take two equal frames of it.
+
+    The view holds one white image; the first shot misses (its tab is brought to the front only after the
+    viewer answered "not found"), and the picture must still be white where the notice would sit (the top's
+    right half). The render tab holds this one view only: a container of one child, which the blueprint reads back
+    as a plain path rather than a list (brought to the front, it was never found)."""
+    from tests.test_recording import fake_scene
+
+    rrd = tmp_path / "white.rrd"
+    with Recorder(rrd, method="barf") as rec:
+        rec.log_scene(fake_scene())
+        rec.set_step(0)
+        # taller than the view (about 4:5): the image fills its height, where the notice sits (at the top)
+        rec.log_image("render/0/rgb", np.full((160, 120, 3), 255, np.uint8), jpeg=False)
+
+    class MissFirst:
+        """The viewer, whose first shot is asked for before the view's tab is in front."""
+
+        def __init__(self, real):
+            self.real, self.missed = real, False
+
+        def take_screenshot(self, view_id):
+            if not self.missed:
+                self.missed = True
+                try:
+                    return self.real.take_screenshot(view_id)
+                finally:
+                    snap._bring_to_front(self.real, view_id)
+            return self.real.take_screenshot(view_id)
+
+    with snap.headless_viewer() as real:
+        real.open([str(rrd)])
+        snap._wait_loaded(real)
+        view_id = snap._view_id(real.get_state(), "render/0/rgb")
+        png = snap._settled_screenshot(MissFirst(real), view_id)
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    h, w = image.shape[:2]
+    top_right = image[:int(0.04 * h), int(0.6 * w):int(0.9 * w)]
+    assert top_right.min() > 200, f"a notice (dark pixels, min {top_right.min()}) is over the white image"

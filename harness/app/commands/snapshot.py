@@ -37,6 +37,7 @@ from harness.core.errors import HarnessError
 
 SETTLE_TIMEOUT_S = 60.0
 LOAD_TIMEOUT_S = 60.0
+NOTICE_S = 6.0  # how long a shot waits after a "view not found" miss: the viewer's notice of it stays ~4 s (Rerun 0.41)
 
 
 class ViewerUnavailable(HarnessError):
@@ -184,7 +185,9 @@ def _bring_to_front(viewer: Any, view_id: str) -> None:
     tree = current.blueprint
     parent = {}
     for path, archetypes in tree.items():
-        for child in (archetypes.get("ContainerBlueprint") or {}).get("contents", []):
+        contents = (archetypes.get("ContainerBlueprint") or {}).get("contents", [])
+        # a container of one child reads back with that child's path as a plain string, not a list of one
+        for child in [contents] if isinstance(contents, str) else contents:
             parent[child] = path
     node, changed = f"/view/{view_id}", False
     while node in parent:
@@ -201,6 +204,7 @@ def _settled_screenshot(viewer: Any, view_id: str | None, timeout: float = SETTL
     """A screenshot once two in a row are identical (images decoded, notices gone), or the last one at timeout."""
     deadline = time.monotonic() + timeout
     previous = None
+    notice_gone = 0.0  # monotonic time when the viewer's last "not found" notice has faded
     while True:
         try:
             png = viewer.take_screenshot(view_id)
@@ -208,10 +212,13 @@ def _settled_screenshot(viewer: Any, view_id: str | None, timeout: float = SETTL
             # a view just brought to the front (_bring_to_front) is "not found" until the viewer has painted it
             if view_id is None or "not found" not in str(exc).lower() or time.monotonic() > deadline:
                 raise HarnessError(f"the viewer could not capture view {view_id}: {str(exc).splitlines()[0]}") from None
+            # each miss also puts up a notice ("... not found for screenshot") over the view for ~4 s, unchanged
+            # frame to frame, so two equal shots in that time can be of the notice (fern's render/10/rgb was)
+            notice_gone = time.monotonic() + NOTICE_S
             time.sleep(0.5)
             continue
         digest = hashlib.sha256(png).digest()
-        if digest == previous or time.monotonic() > deadline:
+        if (digest == previous and time.monotonic() >= notice_gone) or time.monotonic() > deadline:
             return png
         previous = digest
         time.sleep(0.5)
