@@ -538,3 +538,14 @@ def test_view_geometry():
     pts = np.array([[0, 0, 0], [1, 1, 0], [0, 1, 1], [1e4, 0, 0], [np.nan, 0, 0]], float)
     np.testing.assert_array_equal(points_near_cameras(pts, scene.world_from_cam[:, :3, 3]),
                                   [True, True, True, False, False])
+
+
+def test_depth_display_range_ignores_a_few_far_pixels():
+    from harness.app.recording import depth_display_range
+
+    d = np.tile(np.linspace(1.0, 2.0, 100), (100, 1))
+    d[:3, :3] = 1000.0
+    d[5, 5], d[6, 6] = 0.0, np.inf  # no data
+    lo, hi = depth_display_range(d)
+    assert 1.0 <= lo < 1.05 and 1.95 < hi <= 2.0
+    assert depth_display_range(np.zeros((4, 4))) is None and depth_display_range(np.full((4, 4), 3.0)) is None

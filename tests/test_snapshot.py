@@ -271,3 +271,24 @@ def test_a_missed_shot_leaves_no_notice_in_the_picture(viewer, tmp_path):
     h, w = image.shape[:2]
     top_right = image[:int(0.04 * h), int(0.6 * w):int(0.9 * w)]
     assert top_right.min() > 200, f"a notice (dark pixels, min {top_right.min()}) is over the white image"
+
+
+def test_a_few_far_pixels_do_not_flatten_a_depth_image(viewer, tmp_path):
+    """A depth ramp 1 -> 2 (left to right) with a 3 x 3 patch at 1000 (a NeRF's background at the far bound): the
+    colour map must still run across the ramp, i.e. its left and right quarters differ in colour (they were one
+    shade when the map spanned every depth)."""
+    from tests.test_recording import fake_scene
+
+    depth = np.tile(np.linspace(1.0, 2.0, 120, dtype=np.float32), (160, 1))
+    depth[:3, -3:] = 1000.0
+    rrd = tmp_path / "depth.rrd"
+    with Recorder(rrd, method="barf") as rec:
+        rec.log_scene(fake_scene())
+        rec.set_step(0)
+        rec.log_depth("render/0/depth", depth)
+    image = _image(snap.take_snapshot([rrd], tmp_path / "depth.png", view="render/0/depth")).astype(np.float64)
+    h, w = image.shape[:2]
+    rows = slice(int(0.3 * h), int(0.7 * h))
+    left, right = image[rows, int(0.15 * w):int(0.3 * w)], image[rows, int(0.7 * w):int(0.85 * w)]
+    gap = np.abs(left.mean((0, 1)) - right.mean((0, 1))).max()
+    assert gap > 60, f"the ramp's two ends are {gap:.0f} apart in colour (0-255)"

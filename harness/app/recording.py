@@ -784,13 +784,17 @@ class Recorder:
             self._add_view(tab or entity.split("/")[0], entity)
 
     def log_depth(self, entity: str, depth: np.ndarray, meter: float = 1.0) -> None:
-        """Log a depth image (H, W) float at `entity` at the current time; non-finite depths become 0 (= no data)."""
+        """Log a depth image (H, W) float at `entity` at the current time; non-finite depths become 0 (= no data).
+
+        The colour map spans the 2nd to 98th percentile of the positive depths (DEPTH_PERCENTILES), clamped outside:
+        left to the viewer it spans them all, and a few far pixels (a NeRF's background in NDC, out to the far
+        bound) left fern's whole plant in one shade below a red patch."""
         if self._stream is None:
             return
         entity = self._namespaced(entity)
         d = np.asarray(depth, dtype=np.float32).squeeze()
         d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
-        self._log(entity, self._rr.DepthImage(d, meter=meter))
+        self._log(entity, self._rr.DepthImage(d, meter=meter, depth_range=depth_display_range(d)))
         self._add_view(entity.split("/")[0], entity)
 
     def log_keypoints(
@@ -942,6 +946,20 @@ def _metric_grid(metrics: list[str], methods: list[str] | None, name: str) -> An
                                         # one series a plot: the title names it; the overlay's legend names methods
                                         plot_legend=rrb.PlotLegend(visible=methods is not None)))
     return rrb.Grid(contents=views, name=name)
+
+
+DEPTH_PERCENTILES = (2.0, 98.0)
+
+
+def depth_display_range(depth: np.ndarray) -> tuple[float, float] | None:
+    """(lo, hi) for a depth image's colour map: DEPTH_PERCENTILES of its positive finite values; None (the
+    viewer's own range) when fewer than two differ."""
+    d = np.asarray(depth, np.float64)
+    d = d[np.isfinite(d) & (d > 0)]
+    if d.size < 2:
+        return None
+    lo, hi = np.percentile(d, DEPTH_PERCENTILES)
+    return (float(lo), float(hi)) if hi > lo else None
 
 
 def _eye_controls(eye: dict | None) -> Any:
