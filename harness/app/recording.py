@@ -453,8 +453,8 @@ class Recorder:
         self._views3d: dict[str, list[str]] = {}  # tab -> origins of extra 3D views (the relative-pose view)
         self._time: set[str] = set()  # timelines set so far (set_time is sticky)
         self._data_timelines: set[str] = set()  # timelines something temporal was logged on
-        self._metric_timelines: set[str] = set()
-        self._metric_names: list[str] = []  # log_scalar names (without metrics/ and the overlay's method), in order
+        # log_scalar names (without metrics/ and the overlay's method), in first-logged order -> their timelines
+        self._metric_names: dict[str, set[str]] = {}
         self._camera_timelines: set[str] = set()  # timelines the method's own log_cameras calls were on
         self._has_documents = False
         if self.path is None:
@@ -814,9 +814,7 @@ class Recorder:
         if self._stream is None:
             return
         entity = f"metrics/{self.method}/{name}" if self.overlay else f"metrics/{name}"
-        self._metric_timelines |= self._time
-        if name not in self._metric_names:
-            self._metric_names.append(name)
+        self._metric_names.setdefault(name, set()).update(self._time)
         self._log(entity, self._rr.Scalars(float(value)))
 
     def log_text(self, message: str, level: str = "INFO") -> None:
@@ -917,7 +915,7 @@ class Recorder:
                                     raw_eyes={self.method: self._raw_eye},
                                     views=self._views, views3d=self._views3d, documents=self._has_documents,
                                     timeline=timeline,
-                                    metrics=self._metric_names if timeline in self._metric_timelines else [],
+                                    metrics=[n for n, tl in self._metric_names.items() if timeline in tl],
                                     overlay=self.overlay)
 
     def _send_blueprint(self, stream: Any = None) -> None:
@@ -945,7 +943,8 @@ def _metric_grid(metrics: list[str], methods: list[str] | None, name: str) -> An
                                         axis_x=rrb.TimeAxis(link="Independent", view_range=whole_run),
                                         # one series a plot: the title names it; the overlay's legend names methods
                                         plot_legend=rrb.PlotLegend(visible=methods is not None)))
-    return rrb.Grid(contents=views, name=name)
+    # in two rows beyond three plots: one row of five or more left no room for their names
+    return rrb.Grid(contents=views, name=name, grid_columns=len(views) if len(views) <= 3 else -(-len(views) // 2))
 
 
 DEPTH_PERCENTILES = (2.0, 98.0)
@@ -1018,7 +1017,9 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
         probe, own = own, []
     if probe:
         bottom.append(_metric_grid(probe, names if overlay else None, "pose error" if own else "metrics"))
-    left = rrb.Vertical(main, rrb.Horizontal(contents=bottom), row_shares=[3, 1]) if bottom else main
+    # the scores' table needs a third of the row; the plots the rest
+    shares = [1, 2] if documents and probe else None
+    left = rrb.Vertical(main, rrb.Horizontal(contents=bottom, column_shares=shares), row_shares=[3, 1]) if bottom else main
     tabs: list[Any] = list(side)
     for tab, origins in (views or {}).items():
         tabs.append(rrb.Grid(contents=[rrb.Spatial2DView(origin=o, name=o) for o in origins[:MAX_VIEWS_PER_TAB]],
