@@ -84,10 +84,10 @@ class NerfOptions(Options):
     width: int = option(64, "decoder (triplane / grid) or MLP width", minimum=1)
     depth: int = option(4, "mlp field only: hidden layers", minimum=1)
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
-    steps: int | None = option(None, "training iterations (none: auto, per field space: 6000 in the box, 12000 "
-                               "in ndc, whose rays carry 16 stratified samples (32 from half-way) against the "
-                               "box's 8 + 24; trainer.AUTO_BY_SPACE)", minimum=1)
-    # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_BY_SPACE): 6000 steps of
+    steps: int | None = option(None, "training iterations (none: auto, 12000 in the box and in ndc, whose rays "
+                               "carry 16 stratified samples (32 from half-way) against the box's 8 + 24; "
+                               "trainer.AUTO_BY_SPACE)", minimum=1)
+    # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_BY_SPACE): 12000 steps of
     # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc (32 from
     # half-way: n_samples_late)
     n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box and in ndc)", minimum=1)
@@ -564,7 +564,7 @@ class NerfBase(Method):
 
 
 # tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px; steps, rays and samples per space as in
-# trainer.AUTO_BY_SPACE: 6000 x 1024 rays in the box, 12000 x 1024 in ndc; tri-planes 16..128, one torch thread);
+# trainer.AUTO_BY_SPACE: 12000 x 1024 rays in both; tri-planes 16..128, one torch thread);
 # medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
 # sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only).

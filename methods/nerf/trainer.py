@@ -69,8 +69,13 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # start is unsafe from identity (synthetic-forward s1 lost cameras: 21.5 deg), so rays switch from 16 to 32 at half
 # the run: fern s0-s2 1.04 / 1.39 / 2.72 -> 0.73 / 0.92 / 2.50 deg, synthetic-forward 2.22 / 2.33 / 2.08 -> 1.21 / 1.30
 # / 1.24, translation and ate_rel down on all six, ~1.3x the time.
+# box steps 12000 (stop 24; was 6000): lego from noise 0.15, rotation deg / translation x100, seeds 0 / 1 / 2: 0.434
+# / 0.348 / 1.008 (seed 2 lost camera 22) -> 0.318 / 0.80, 0.278 / 0.83 (measured 2026-12-18), 0.343 / 0.96, in 772-858 s
+# one core each side by side: the 15-minute budget holds twice the old run. (12000 steps were once turned down
+# because they derailed synthetic-forward from identity, in ndc under the old global schedule; the spaces have had
+# their own autos since.)
 AUTO_BY_SPACE = {
-    "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 6000, "balanced_images": False,
+    "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
             "lr_pose_end": 2e-4, "n_samples_late": 0},
     "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
             "lr_pose_end": 2e-3, "n_samples_late": 32},
