@@ -484,8 +484,9 @@ def _views(container) -> list:
 
 def test_each_metric_gets_a_plot_of_its_own():
     """One time-series view per scalar (each its own y axis): the probe's pose errors under the comparison, the
-    method's own in a `metrics` tab; with no probe, the method's under the comparison. An overlay plots each metric
-    once, with every method's series in it."""
+    method's own in a `metrics` tab; a single run with no probe has its own under the comparison. An overlay plots
+    each metric once, with every method's series in it, and keeps its methods' own curves in the tab (the row
+    under the comparison holds their score tables)."""
     from harness.app.recording import comparison_blueprint
 
     def plots(bp):
@@ -503,6 +504,15 @@ def test_each_metric_gets_a_plot_of_its_own():
                                          overlay=True))
     assert overlay == {"reproj_error_px": ("metrics", "metrics",
                                            ["+ metrics/sfm/reproj_error_px", "+ metrics/colmap/reproj_error_px"])}
+
+    def under_comparison(bp):  # the left column: the comparison above the row of scores and plots
+        return [v[2] for v in _views(bp.root_container.contents[0]) if v[1] == "TimeSeriesView"]
+
+    assert under_comparison(comparison_blueprint(["sfm"], reference=True, metrics=["ba_cost"])) == ["ba_cost"]
+    assert under_comparison(comparison_blueprint(["sfm", "colmap"], reference=True, metrics=["ba_cost"],
+                                                 overlay=True)) == []
+    assert under_comparison(comparison_blueprint(["barf", "nerfmm"], reference=True, overlay=True,
+                                                 metrics=["loss", "eval/barf_rot_deg"])) == ["eval/barf_rot_deg"]
     assert not plots(comparison_blueprint(["sfm"], reference=True, metrics=[]))
 
 

@@ -929,6 +929,7 @@ def _metric_grid(metrics: list[str], methods: list[str] | None, name: str) -> An
     """A grid of time-series views, one per scalar name: each metric on a y axis of its own (on one shared axis a
     translation error near 300 x100 at the start flattened a loss near 0.01 and every other curve to a line).
     methods: the overlay's method entity parts (one series per method in each plot), None for a single run."""
+    import rerun as rr
     import rerun.blueprint as rrb
 
     # The whole run on the x axis. Left to the viewer (Rerun 0.41), a plot opens on about the last 1000 steps at
@@ -939,7 +940,9 @@ def _metric_grid(metrics: list[str], methods: list[str] | None, name: str) -> An
     for metric in metrics:
         where = ({"origin": f"metrics/{metric}"} if methods is None else
                  {"origin": "metrics", "contents": [f"+ metrics/{m}/{metric}" for m in methods]})
-        views.append(rrb.TimeSeriesView(**where, name=metric,
+        # an overlay's series are named by method (else the legend shows each entity path, cut short)
+        names = {} if methods is None else {f"metrics/{m}/{metric}": rr.SeriesLines(names=m) for m in methods}
+        views.append(rrb.TimeSeriesView(**where, name=metric, overrides=names or None,
                                         axis_x=rrb.TimeAxis(link="Independent", view_range=whole_run),
                                         # one series a plot: the title names it; the overlay's legend names methods
                                         plot_legend=rrb.PlotLegend(visible=methods is not None)))
@@ -1008,17 +1011,21 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
     else:
         main, side = raw_views[0], raw_views[1:]
     summaries = [f"summary/{m}" for m in names] if overlay else ["summary"]
-    bottom: list[Any] = []
-    if documents:
-        bottom += [rrb.TextDocumentView(origin=o, name="scores" if len(summaries) == 1 else o) for o in summaries]
+    scores = ([rrb.TextDocumentView(origin=o, name="scores" if len(summaries) == 1 else o) for o in summaries]
+              if documents else [])
     probe = [n for n in metrics or [] if n.startswith("eval/")]
     own = [n for n in metrics or [] if not n.startswith("eval/")]
-    if not probe:
+    if not probe and not overlay:
+        # a single run without the probe: its own curves under the comparison (an overlay's scores fill that row)
         probe, own = own, []
+    bottom: list[Any] = list(scores)
+    shares = None
     if probe:
-        bottom.append(_metric_grid(probe, names if overlay else None, "pose error" if own else "metrics"))
-    # the scores' table needs a third of the row; the plots the rest
-    shares = [1, 2] if documents and probe else None
+        grid = _metric_grid(probe, names if overlay else None, "pose error" if own else "metrics")
+        # the methods' score tables side by side (in one container), then the plots; a table needs about a third
+        # of the row, an overlay's three of them three fifths
+        bottom = ([rrb.Horizontal(contents=scores)] if len(scores) > 1 else scores) + [grid]
+        shares = [len(scores), 2] if scores else None
     left = rrb.Vertical(main, rrb.Horizontal(contents=bottom, column_shares=shares), row_shares=[3, 1]) if bottom else main
     tabs: list[Any] = list(side)
     for tab, origins in (views or {}).items():
