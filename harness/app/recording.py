@@ -941,8 +941,9 @@ def _metric_grid(metrics: list[str], methods: list[str] | None, name: str) -> An
         where = ({"origin": f"metrics/{metric}"} if methods is None else
                  {"origin": "metrics", "contents": [f"+ metrics/{m}/{metric}" for m in methods]})
         # an overlay's series are named by method (else the legend shows each entity path, cut short)
-        names = {} if methods is None else {f"metrics/{m}/{metric}": rr.SeriesLines(names=m) for m in methods}
-        views.append(rrb.TimeSeriesView(**where, name=metric, overrides=names or None,
+        series_names = None if methods is None else {f"metrics/{m}/{metric}": rr.SeriesLines(names=m)
+                                                     for m in methods}
+        views.append(rrb.TimeSeriesView(**where, name=metric, overrides=series_names,
                                         axis_x=rrb.TimeAxis(link="Independent", view_range=whole_run),
                                         # one series a plot: the title names it; the overlay's legend names methods
                                         plot_legend=rrb.PlotLegend(visible=methods is not None)))
@@ -996,8 +997,9 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
     view_eye() of its own-frame view (from its final estimate); views / views3d: 2D and
     extra 3D view origins per tab; documents: show config and summary; timeline: what the time panel binds to;
     metrics: the scalar names logged on that timeline (log_scalar's, e.g. "loss", "eval/barf_rot_deg"), one plot
-    each: the probe's pose errors (eval/...) under the comparison, the method's own in a "metrics" tab (under the
-    comparison when there is no probe)."""
+    each: the probe's pose errors (eval/...) under the comparison, the method's own in a "metrics" tab (a single
+    run without the probe has its own under the comparison; an overlay keeps them in the tab, its score tables
+    filling that row)."""
     import rerun.blueprint as rrb
 
     names = [entity_part(m) for m in methods]
@@ -1013,15 +1015,15 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
     summaries = [f"summary/{m}" for m in names] if overlay else ["summary"]
     scores = ([rrb.TextDocumentView(origin=o, name="scores" if len(summaries) == 1 else o) for o in summaries]
               if documents else [])
-    probe = [n for n in metrics or [] if n.startswith("eval/")]
-    own = [n for n in metrics or [] if not n.startswith("eval/")]
-    if not probe and not overlay:
+    below = [n for n in metrics or [] if n.startswith("eval/")]  # plotted under the comparison: the probe's
+    in_tab = [n for n in metrics or [] if not n.startswith("eval/")]  # the method's own, in the metrics tab
+    if not below and not overlay:
         # a single run without the probe: its own curves under the comparison (an overlay's scores fill that row)
-        probe, own = own, []
+        below, in_tab = in_tab, []
     bottom: list[Any] = list(scores)
     shares = None
-    if probe:
-        grid = _metric_grid(probe, names if overlay else None, "pose error" if own else "metrics")
+    if below:
+        grid = _metric_grid(below, names if overlay else None, "pose error" if in_tab else "metrics")
         # the methods' score tables side by side (in one container), then the plots; a table needs about a third
         # of the row, an overlay's three of them three fifths
         bottom = ([rrb.Horizontal(contents=scores)] if len(scores) > 1 else scores) + [grid]
@@ -1033,8 +1035,8 @@ def comparison_blueprint(methods: list[str], *, reference: bool, eye: dict | Non
                              name=tab))
     for tab, origins in (views3d or {}).items():
         tabs.append(rrb.Grid(contents=[rrb.Spatial3DView(origin=o, name=o) for o in origins], name=tab))
-    if own:
-        tabs.append(_metric_grid(own, names if overlay else None, "metrics"))
+    if in_tab:
+        tabs.append(_metric_grid(in_tab, names if overlay else None, "metrics"))
     tabs.append(rrb.TextLogView(origin="log", name="log"))
     if documents:
         tabs.append(rrb.TextDocumentView(origin="config", name="config"))

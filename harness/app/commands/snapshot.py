@@ -326,12 +326,13 @@ def bench_blueprint(runs: list[dict]) -> Any:
     entities: set[str] = set()
     timelines: set[str] = set()
     metric_timelines: dict[str, set[str]] = {}  # metric name (metrics/<method>/<name>) -> its timelines
+    method_parts = {entity_part(m) for m in methods}
     for run in runs:
         for entity, rows in read_rrd_rows(run["recording"]).items():
             entities.add(entity)
             timelines |= set(rows) - {"static", "log_time"}
             parts = entity.split("/", 2)
-            if parts[0] == "metrics" and len(parts) == 3 and parts[1] in {entity_part(m) for m in methods}:
+            if parts[0] == "metrics" and len(parts) == 3 and parts[1] in method_parts:
                 metric_timelines.setdefault(parts[2], set()).update(set(rows) - {"static", "log_time"})
     views: dict[str, list[str]] = {}
     for entity in sorted(entities, key=_natural):
