@@ -411,6 +411,48 @@ def test_object_pivot_orbits_about_the_looked_at_point():
     assert not np.allclose(moved[:3, 3], pose[:3, 3], atol=1e-2)
 
 
+def test_layout_rotation_turns_the_free_centres_about_their_anchor_and_finds_a_tilted_layout():
+    """pose_layout: the shared rotation turns the free cameras' centres about the fixed camera (their anchor) and
+    leaves every orientation; fitting it alone to a centre layout tilted 3 deg about x brings the centres there.
+    The trainer steps it with the poses."""
+    rng = np.random.default_rng(0)
+    init = np.repeat(np.eye(4)[None], 6, 0)
+    init[:, :2, 3] = rng.uniform(-1, 1, (6, 2))  # a forward-facing rig: centres spread in the image plane
+    fixed = np.zeros(6, bool)
+    fixed[0] = True
+    corr = PoseCorrections(init, fixed, layout=True)
+    tilt = se3_exp_np(np.array([0, 0, 0, math.radians(3.0), 0, 0]))[:3, :3]
+    anchor = init[0, :3, 3]
+    target = torch.as_tensor(anchor + (init[:, :3, 3] - anchor) @ tilt.T, dtype=torch.float32)
+    opt = torch.optim.Adam([corr.layout], lr=2e-3)
+    errors = []
+    for _ in range(300):
+        err = (corr.all()[:, :3, 3] - target).pow(2).sum(-1).mean()
+        errors.append(float(err.detach()))
+        opt.zero_grad()
+        err.backward()
+        opt.step()
+    moved = corr.all().detach().double().numpy()
+    assert errors[-1] < 1e-3 * errors[0]
+    assert np.allclose(moved[:, :3, :3], init[:, :3, :3], atol=1e-6)  # orientations kept
+    assert np.allclose(moved[0], init[0], atol=1e-6)  # the fixed camera stays
+    assert math.degrees(float(corr.layout.detach().norm())) == pytest.approx(3.0, abs=0.05)
+
+    cfg = {**Barf.resolve("default", {}).to_dict(), "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8],
+           "steps": 10}
+    n, h, w = 4, 12, 12
+    images = np.random.default_rng(0).uniform(0, 1, (n, h, w, 3)).astype(np.float32)
+    K = np.repeat(intrinsics_matrix(20.0, 20.0, 5.5, 5.5)[None], n, 0)
+    for layout in (False, True):
+        tr = NerfTrainer({**cfg, "pose_layout": layout}, images, K, orbit_poses(n), np.ones(n, bool),
+                         np.zeros(n, bool), Space("box", 1.5), "cpu", 0, True, False, True)
+        assert (tr.poses.layout is not None) == layout
+        if layout:
+            tr.step()
+            assert any(p is tr.poses.layout for g in tr.opt_pose.param_groups for p in g["params"])
+            assert float(tr.poses.layout.detach().abs().sum()) > 0  # stepped
+
+
 def test_grid_level_weights_keep_the_coarsest_level_open():
     from methods.nerf.field import level_weights
 

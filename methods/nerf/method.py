@@ -117,6 +117,9 @@ class NerfOptions(Options):
     lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
                                        "ndc, where the last common tilt of the orientations is still moving late; "
                                        "trainer.AUTO_BY_SPACE)", minimum=1e-12)
+    pose_layout: bool = option(False, "one more learned rotation shared by the cameras that turns their centre "
+                               "layout about its mean and keeps their orientations (the forward-facing weak mode "
+                               "as one coordinate; poses.PoseCorrections)")
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
@@ -343,6 +346,7 @@ class NerfBase(Method):
                            **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance",
                                                                  "n_samples_late")},
                            "lr_pose_end": float(trainer.cfg["lr_pose_end"]),
+                           "pose_layout": bool(trainer.cfg["pose_layout"]),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:

@@ -77,11 +77,16 @@ class PoseCorrections(torch.nn.Module):
     trans_scale: the twist's translation is trans_scale * xi[:3] (its rotation xi[3:]): Adam moves every
     coordinate of xi by about its learning rate per step, so this sets the translation step (in scene units)
     against the rotation step (radians).
+    layout: one more learned rotation (3,) shared by all free cameras, which turns their centres about an anchor
+    (the fixed cameras' mean centre, else all cameras') and leaves their orientations: the forward-facing weak
+    mode, the centre layout tilting against the orientations, which in the per-camera twists is 6N small, noisy
+    coordinates (each camera moving along its optical axis in proportion to its offset) and here one that Adam
+    steps at full size.
     forward(indices (R,)) -> world_from_cam (R, 4, 4) float32, differentiable in the corrections.
     """
 
     def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray, pivot_depth: np.ndarray | None = None,
-                 trans_scale: float = 1.0):
+                 trans_scale: float = 1.0, layout: bool = False):
         super().__init__()
         n = len(world_from_cam_init)
         self.register_buffer("init", torch.as_tensor(np.asarray(world_from_cam_init), dtype=torch.float32))
@@ -95,6 +100,7 @@ class PoseCorrections(torch.nn.Module):
         self.register_buffer("pivot", P)
         self.register_buffer("pivot_inv", P_inv)
         self.xi = torch.nn.Parameter(torch.zeros(n, 6))
+        self.layout = torch.nn.Parameter(torch.zeros(3)) if layout else None
 
     def twists(self) -> torch.Tensor:
         """The corrections (N, 6) [rho, omega] in scene units and radians (zero for fixed images)."""
@@ -102,7 +108,16 @@ class PoseCorrections(torch.nn.Module):
 
     def all(self) -> torch.Tensor:
         """Current world_from_cam (N, 4, 4)."""
-        return self.init @ self.pivot @ se3_exp(self.twists()) @ self.pivot_inv
+        pose = self.init @ self.pivot @ se3_exp(self.twists()) @ self.pivot_inv
+        if self.layout is None:
+            return pose
+        R = se3_exp(torch.cat([self.layout.new_zeros(3), self.layout]))[:3, :3]
+        centres = pose[:, :3, 3]
+        fixed = self.free[:, 0] == 0
+        anchor = (centres[fixed] if bool(fixed.any()) else centres).mean(0)
+        turned = anchor + (centres - anchor) @ R.T
+        centres = torch.where(fixed[:, None], centres, turned)
+        return torch.cat([torch.cat([pose[:, :3, :3], centres[..., None]], -1), pose[:, 3:]], -2)
 
     def forward(self, indices: torch.Tensor) -> torch.Tensor:
         # one exponential per camera, then a gather per ray (R rays share N << R cameras)

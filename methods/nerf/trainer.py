@@ -142,13 +142,14 @@ class NerfTrainer:
         # and learning rate were tuned at one unit, so ndc measures the intervals in units of near / this
         self.delta_scale = float(config.get("ndc_density_scale", 1.0)) if space.kind == "ndc" else 1.0
         self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth,
-                                     self.trans_scale).to(self.device)
+                                     self.trans_scale, bool(self.cfg.get("pose_layout", False))).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
         self.background = 1.0 if config["white_background"] else None
         # not fused=True: 1.0 against 3.0 ms a step on one core, but no end-to-end gain measurable, and the rounding
         # change alone turned synthetic-forward from identity (tiny, seed 0) from 2.4 deg into a 14.4 deg failure
         self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
-        pose_params = [self.poses.xi] + ([self.log_focal] if learn_focal else [])
+        pose_params = [self.poses.xi] + ([self.poses.layout] if self.poses.layout is not None else []) \
+            + ([self.log_focal] if learn_focal else [])
         self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
         self.it = 0
         self.occupancy = None
