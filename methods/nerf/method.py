@@ -117,9 +117,11 @@ class NerfOptions(Options):
     lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
                                        "ndc, where the last common tilt of the orientations is still moving late; "
                                        "trainer.AUTO_BY_SPACE)", minimum=1e-12)
-    pose_layout: bool = option(False, "one more learned rotation shared by the cameras that turns their centre "
-                               "layout about its mean and keeps their orientations (the forward-facing weak mode "
-                               "as one coordinate; poses.PoseCorrections)")
+    pose_layout: bool = option(False, "one more learned rotation shared by the free cameras that turns their "
+                               "centres about an anchor (the fixed cameras' mean centre, else all cameras') and "
+                               "keeps their orientations: the forward-facing weak mode as one coordinate "
+                               "(poses.PoseCorrections; off by default: it helps barf on fern a little, ties on "
+                               "synthetic-forward and hurts NeRF--; methods/nerf/README.md, stop 25)")
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
