@@ -160,12 +160,13 @@ def test_noise_protocol_is_right_multiplied():
     assert 5.0 < rot.mean() < 25.0  # ~0.15 * sqrt(3) rad before alignment
 
 
-def _tiny_trainer(refine=True, learn_focal=False, steps=10):
+def _tiny_trainer(refine=True, learn_focal=False, steps=10, **options):
     n, h, w = 4, 12, 12
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 1, (n, h, w, 3)).astype(np.float32)
     K = np.repeat(intrinsics_matrix(20.0, 20.0, 5.5, 5.5)[None], n, 0)
-    cfg = Barf.resolve("default", {"steps": steps, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}).to_dict()
+    cfg = Barf.resolve("default", {"steps": steps, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8],
+                                   **options}).to_dict()
     fixed = np.array([True, False, False, False])
     return NerfTrainer(cfg, images, K, orbit_poses(n), np.ones(n, bool), fixed, Space("box", 1.5), "cpu", 0,
                        refine, learn_focal, True)
@@ -438,14 +439,8 @@ def test_layout_rotation_turns_the_free_centres_about_their_anchor_and_finds_a_t
     assert np.allclose(moved[0], init[0], atol=1e-6)  # the fixed camera stays
     assert math.degrees(float(corr.layout.detach().norm())) == pytest.approx(3.0, abs=0.05)
 
-    cfg = {**Barf.resolve("default", {}).to_dict(), "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8],
-           "steps": 10}
-    n, h, w = 4, 12, 12
-    images = np.random.default_rng(0).uniform(0, 1, (n, h, w, 3)).astype(np.float32)
-    K = np.repeat(intrinsics_matrix(20.0, 20.0, 5.5, 5.5)[None], n, 0)
     for layout in (False, True):
-        tr = NerfTrainer({**cfg, "pose_layout": layout}, images, K, orbit_poses(n), np.ones(n, bool),
-                         np.zeros(n, bool), Space("box", 1.5), "cpu", 0, True, False, True)
+        tr = _tiny_trainer(pose_layout=layout)
         assert (tr.poses.layout is not None) == layout
         if layout:
             tr.step()
