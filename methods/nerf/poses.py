@@ -101,6 +101,10 @@ class PoseCorrections(torch.nn.Module):
         self.register_buffer("pivot_inv", P_inv)
         self.xi = torch.nn.Parameter(torch.zeros(n, 6))
         self.layout = torch.nn.Parameter(torch.zeros(3)) if layout else None
+        # the layout's anchor, the mean centre of these cameras: the fixed ones, else all; chosen once here, not per
+        # step (the gauge does not change during a run, and a per-step test of it is a device sync on a GPU)
+        held = np.asarray(fixed, bool)
+        self.register_buffer("anchor_idx", torch.as_tensor(np.flatnonzero(held if held.any() else np.ones(n, bool))))
 
     def twists(self) -> torch.Tensor:
         """The corrections (N, 6) [rho, omega] in scene units and radians (zero for fixed images)."""
@@ -113,10 +117,9 @@ class PoseCorrections(torch.nn.Module):
             return pose
         R = se3_exp(torch.cat([self.layout.new_zeros(3), self.layout]))[:3, :3]
         centres = pose[:, :3, 3]
-        fixed = self.free[:, 0] == 0
-        anchor = (centres[fixed] if bool(fixed.any()) else centres).mean(0)
+        anchor = centres.index_select(0, self.anchor_idx).mean(0)
         turned = anchor + (centres - anchor) @ R.T
-        centres = torch.where(fixed[:, None], centres, turned)
+        centres = torch.where(self.free > 0, turned, centres)  # fixed cameras (free = 0) stay
         return torch.cat([torch.cat([pose[:, :3, :3], centres[..., None]], -1), pose[:, 3:]], -2)
 
     def forward(self, indices: torch.Tensor) -> torch.Tensor:
