@@ -71,9 +71,9 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # / 1.24, translation and ate_rel down on all six, ~1.3x the time.
 # box steps 12000 (stop 24; was 6000): lego from noise 0.15, rotation deg / translation x100, seeds 0 / 1 / 2: 0.434
 # / 0.348 / 1.008 (seed 2 lost camera 22) -> 0.318 / 0.80, 0.278 / 0.83, 0.343 / 0.96, in 772-851 s one core each
-# side by side (the 2026-12-18 steps=12000 numbers exactly): the 15-minute budget holds twice the old run. (12000 steps were once turned down
-# because they derailed synthetic-forward from identity, in ndc under the old global schedule; the spaces have had
-# their own autos since.)
+# side by side (the 2026-12-18 steps=12000 numbers exactly): the 15-minute budget holds twice the old run.
+# (12000 steps were once turned down because they derailed synthetic-forward from identity, in ndc under the old
+# global schedule; the spaces have had their own autos since.)
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
             "lr_pose_end": 2e-4, "n_samples_late": 0},
