@@ -52,7 +52,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     from datasets.blender import load
     from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
-    from methods.nerf.trainer import NerfTrainer, Space
+    from methods.nerf.trainer import NerfTrainer, Space, resolve_auto
 
     overrides = dict(kv.split("=", 1) for kv in args.set)
     scene = load(os.path.join(args.data, "nerf_synthetic", "lego"))
@@ -65,7 +65,7 @@ def main() -> None:
             cfg = dict(m.config)
             if cls.refine_poses and "pose_warmup" in cfg:
                 cfg["pose_warmup"] = 0.0  # time the steady state: poses move
-            images, K = m._prepare_images(inputs, scene.K)
+            images, K = m._prepare_images(inputs, scene.K, int(resolve_auto(cfg, "box")["max_size"]))
             n = len(images)
             fixed = np.zeros(n, bool)
             fixed[0] = True

@@ -215,6 +215,10 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
     assert resolve_auto(cfg, "ndc")["balanced_images"] is True
     assert resolve_auto(cfg, "box")["balanced_images"] is False
     assert resolve_auto({**cfg, "balanced_images": False}, "ndc")["balanced_images"] is False
+    # twice the pixels in ndc (stop 26: fern's tilt halves), the box's lego numbers at 100 px; 0 (as loaded) kept
+    assert cfg["max_size"] is None
+    assert (resolve_auto(cfg, "box")["max_size"], resolve_auto(cfg, "ndc")["max_size"]) == (100, 200)
+    assert resolve_auto({**cfg, "max_size": 0}, "ndc")["max_size"] == 0
     # the pose lr decays 10x less in ndc (from identity the last common tilt still moves late), 100x in the box
     assert cfg["lr_pose_end"] is None
     assert resolve_auto(cfg, "ndc")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 10)
@@ -860,6 +864,18 @@ def test_identity_start_in_ndc_lowers_the_rotation_error():
     start = relative_rotation_errors(np.repeat(np.eye(4)[None], n, 0), ref)[: n - 1]
     end = relative_rotation_errors(result.world_from_cam, ref)[: n - 1]
     assert end.mean() < 0.6 * start.mean()
+
+
+def test_auto_max_size_trains_ndc_at_200_px():
+    """max_size left at none: a forward-facing run (ndc) trains on images area-downsampled to 200 px on the long
+    side (AUTO_BY_SPACE), and says so in its stats; a set max_size is kept."""
+    scene = _rotation_scene(n=3, size=240)
+    for max_size, size in ((None, 200), (60, 60)):
+        method = Barf.create("default", **{**REDUCED, "max_size": max_size, "steps": 2, "n_rays": 32,
+                                           "n_samples": 4}, space="ndc", init="identity")
+        result = run_on_scene(method, scene)
+        assert result.stats["max_size"] == (200 if max_size is None else max_size)
+        assert result.stats["train_size"] == [size, size]
 
 
 class _ScaledBall(_BallField):

@@ -71,8 +71,9 @@ class NerfOptions(Options):
                              "flow triangulated with the initial poses); auto: unbounded for init=identity, scene "
                              "for reference/noise, else points when the init run has >= 100, else flow",
                              choices=("auto", "unbounded", "scene", "points", "flow"))
-    max_size: int = option(100, "training images are area-downsampled so that max(H, W) <= max_size (0: as "
-                           "loaded, the resolution an init stage such as sfm worked at)", minimum=0)
+    max_size: int | None = option(None, "training images are area-downsampled so that max(H, W) <= max_size (0: "
+                                  "as loaded, the resolution an init stage such as sfm worked at; none: auto, 100 "
+                                  "in the box, 200 in ndc; trainer.AUTO_BY_SPACE)", minimum=0)
     field: str = option("triplane", "radiance field: triplane (K-Planes style), grid (dense 3D grids) or mlp "
                         "(BARF's positional-encoding MLP)", choices=("triplane", "grid", "mlp"))
     grid_resolutions: list[int] = option([16, 32, 64, 128], "triplane / grid: resolution of each level, coarse to "
@@ -270,7 +271,7 @@ class NerfBase(Method):
 
     # ---------------------------------------------------------------------------------------------
     def run(self, inputs, recorder, probe) -> MethodResult:
-        from methods.nerf.trainer import NerfTrainer
+        from methods.nerf.trainer import NerfTrainer, resolve_auto
 
         opts = self.options
         timer = StageTimer()
@@ -297,11 +298,12 @@ class NerfBase(Method):
             if train.sum() < 2:
                 raise HarnessError(f"scene {inputs.name}: fewer than 2 usable training images")
             with timer("prepare"):
-                images, K = self._prepare_images(inputs, K_scene)
-                c, s = (np.zeros(3), 1.0)
-                near_far = None
                 kind, why = (opts.space, "as set") if opts.space != "auto" else choose_space(
                     opts.init, inputs.bounds is not None, init_poses[train])
+                max_size = int(resolve_auto(self.config, kind)["max_size"])
+                images, K = self._prepare_images(inputs, K_scene, max_size)
+                c, s = (np.zeros(3), 1.0)
+                near_far = None
                 if kind == "box":
                     c, s = object_frame(init_poses[train])
                 else:
@@ -347,7 +349,8 @@ class NerfBase(Method):
                            # the rays and samples resolved for this space (auto: trainer.AUTO_BY_SPACE)
                            **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance",
                                                                  "n_samples_late")},
-                           "lr_pose_end": float(trainer.cfg["lr_pose_end"]),
+                           "lr_pose_end": float(trainer.cfg["lr_pose_end"]), "max_size": max_size,
+                           "train_size": [int(trainer.h), int(trainer.w)],
                            "pose_layout": bool(trainer.cfg["pose_layout"]),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
@@ -371,13 +374,14 @@ class NerfBase(Method):
             torch.set_num_threads(threads_before)
 
     # ---------------------------------------------------------------------------------------------
-    def _prepare_images(self, inputs, K_scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Images (N, h, w, 3) float32 downsampled to max_size and their intrinsics (N, 3, 3)."""
+    def _prepare_images(self, inputs, K_scene: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Images (N, h, w, 3) float32 area-downsampled so that max(h, w) <= max_size (0: as loaded) and their
+        intrinsics (N, 3, 3)."""
         h, w = inputs.images[0].shape[:2]
         for im in inputs.images:
             if im.shape[:2] != (h, w):
                 raise HarnessError(f"scene {inputs.name}: nerf methods need equal image sizes")
-        f = 1.0 if self.options.max_size == 0 else min(1.0, self.options.max_size / max(h, w))
+        f = 1.0 if max_size == 0 else min(1.0, max_size / max(h, w))
         nh, nw = max(1, round(h * f)), max(1, round(w * f))
         if (nh, nw) != (h, w):
             imgs = [cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in inputs.images]
@@ -569,13 +573,14 @@ class NerfBase(Method):
                 "psnr_per_view": psnrs}
 
 
-# tiny (the defaults): sized for ~15 minutes on a 2-core CPU (100 px; steps, rays and samples per space as in
-# trainer.AUTO_BY_SPACE: 12000 x 1024 rays in both; tri-planes 16..128, one torch thread);
+# tiny (the defaults): sized for ~15 minutes on a 2-core CPU (steps, rays, samples and image size per space as in
+# trainer.AUTO_BY_SPACE: 12000 x 1024 rays in both, 100 px in the box, 200 in ndc; tri-planes 16..128, one torch
+# thread);
 # medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
 # sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only).
-_MEDIUM = dict(n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256], steps=20000,
-               lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False)
+_MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256],
+               steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).

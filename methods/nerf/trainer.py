@@ -74,17 +74,26 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # side by side (the 2026-12-18 steps=12000 numbers exactly): the issue's 15-minute budget holds twice the old run.
 # (12000 steps were once turned down because they derailed synthetic-forward from identity, in ndc under the old
 # global schedule; the spaces have had their own autos since.)
+# max_size 200 in ndc (stop 26; was 100 everywhere): from the exact poses fern's photometric optimum halves with
+# twice the pixels (1.04 -> 0.56 deg at 32 samples, stop 25). From identity, rotation deg / translation x100 /
+# ate_rel, seeds 0-3: fern 0.73 / 7.2 / 0.021, 0.92 / 5.8 / 0.016, 2.50 / 10.0 / 0.022, 0.70 / 5.15 / 0.0129 ->
+# 0.47 / 5.02 / 0.0145, 0.74 / 4.82 / 0.0131, 1.43 / 7.60 / 0.0170, 0.39 / 4.43 / 0.0137 (two seeds under the
+# goal's 0.5), 1.1-1.3x the time; NeRF-- on fern s0 3.17 / 13.7 / 0.031 -> 1.71 / 9.16 / 0.022 (focal x0.995 ->
+# x0.968). The cost: synthetic-forward (its texture is noise down to about a pixel at 504 px) gets worse, s0-s3
+# 1.21 / 1.30 / 1.24 / 1.15 -> 1.77 / 2.12 / 1.79 / 1.71 deg. Blurred targets early or a 256 grid level win it
+# back but lose fern (methods/nerf/README.md, stop 26); max_size=100 is the old run. The box keeps 100 px: lego
+# meets its goal there.
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
-            "lr_pose_end": 2e-4, "n_samples_late": 0},
+            "lr_pose_end": 2e-4, "n_samples_late": 0, "max_size": 100},
     "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
-            "lr_pose_end": 2e-3, "n_samples_late": 32},
+            "lr_pose_end": 2e-3, "n_samples_late": 32, "max_size": 200},
 }
 
 
 def resolve_auto(config: dict, kind: str) -> dict:
     """config with the options AUTO_BY_SPACE names (n_rays, n_samples, n_importance, steps, balanced_images,
-    lr_pose_end, n_samples_late) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in
+    lr_pose_end, n_samples_late, max_size) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in
     that field space. n_samples_late's auto belongs to the auto n_samples: with n_samples set, it is off."""
     resolved = {**config, **{k: v for k, v in AUTO_BY_SPACE[kind].items() if config.get(k) is None}}
     if config.get("n_samples_late") is None and config.get("n_samples") is not None:
