@@ -191,10 +191,10 @@ def test_gradient_flows_into_pose_params_but_not_the_fixed_camera():
 def test_auto_steps_rays_and_samples_resolve_per_field_space():
     """steps / n_rays / n_samples / n_importance / balanced_images / lr_pose_end / n_samples_late left at none
     resolve per field space; both run 1024 rays x 12000 steps (ndc's in place of 2048 x 6000; the box's since stop
-    24, twice its old 6000), ndc at 16 stratified samples a ray in its first half and twice that in its second
-    (3/4 of the box's 8 + 24 ray-samples per run), balancing the images and decaying the pose lr less in ndc only,
-    and a value that is set is kept (a set n_samples turns the late samples off). The trainer's schedule runs over
-    the resolved steps and ends at the resolved lr."""
+    24, twice its old 6000), ndc at 16 stratified samples a ray in its first half and three times that in its
+    second (stop 26; the box's 8 + 24 ray-samples per run), balancing the images and decaying the pose lr less in
+    ndc only, and a value that is set is kept (a set n_samples turns the late samples off). The trainer's schedule
+    runs over the resolved steps and ends at the resolved lr."""
     cfg = Barf.resolve("default", {}).to_dict()
     assert all(cfg[k] is None for k in ("steps", "n_rays", "n_samples", "n_importance", "balanced_images",
                                         "n_samples_late"))
@@ -205,8 +205,8 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
         per_ray = (1 - r["samples_late_from"]) * late + r["samples_late_from"] * r["n_samples"]
         budget[kind] = r["steps"] * r["n_rays"] * (per_ray + r["n_importance"])
     assert budget["box"] == 12000 * 1024 * 32
-    assert budget["ndc"] == pytest.approx(0.75 * budget["box"])
-    assert resolve_auto(cfg, "ndc")["n_samples_late"] == 2 * resolve_auto(cfg, "ndc")["n_samples"]
+    assert budget["ndc"] == pytest.approx(budget["box"])
+    assert resolve_auto(cfg, "ndc")["n_samples_late"] == 3 * resolve_auto(cfg, "ndc")["n_samples"]
     assert resolve_auto(cfg, "box")["n_samples_late"] == 0
     assert resolve_auto({**cfg, "n_samples": 64}, "ndc")["n_samples_late"] == 0
     assert resolve_auto({**cfg, "n_samples": 64, "n_samples_late": 96}, "ndc")["n_samples_late"] == 96

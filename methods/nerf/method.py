@@ -86,10 +86,10 @@ class NerfOptions(Options):
     depth: int = option(4, "mlp field only: hidden layers", minimum=1)
     n_freqs: int = option(6, "mlp field only: positional-encoding frequency bands", minimum=1)
     steps: int | None = option(None, "training iterations (none: auto, 12000 in the box and in ndc, whose rays "
-                               "carry 16 stratified samples (32 from half-way) against the box's 8 + 24; "
+                               "carry 16 stratified samples (48 from half-way) against the box's 8 + 24; "
                                "trainer.AUTO_BY_SPACE)", minimum=1)
     # steps, rays and samples: none = auto, per field space (methods/nerf/trainer.py AUTO_BY_SPACE): 12000 steps of
-    # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc (32 from
+    # 1024 rays x (8 stratified + 24 importance) samples in the box, 12000 of 1024 x 16 stratified in ndc (48 from
     # half-way: n_samples_late)
     n_rays: int | None = option(None, "rays per iteration (none: auto, 1024 in the box and in ndc)", minimum=1)
     n_samples: int | None = option(None, "stratified samples per ray, one per equal bin of its interval (none: "
@@ -103,7 +103,7 @@ class NerfOptions(Options):
                                     maximum=1.0)
     n_samples_late: int | None = option(None, "> 0: from `samples_late_from` (fraction of the run) on, rays carry "
                                         "this many stratified samples instead of n_samples (a finer quadrature "
-                                        "once the poses have found their basin); 0: off; none: auto, 32 in ndc "
+                                        "once the poses have found their basin); 0: off; none: auto, 48 in ndc "
                                         "when n_samples is auto too, else off", minimum=0)
     samples_late_from: float = option(0.5, "fraction of the run where n_samples_late takes over", minimum=0.0,
                                       maximum=1.0)

@@ -76,18 +76,21 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # global schedule; the spaces have had their own autos since.)
 # max_size 200 in ndc (stop 26; was 100 everywhere): from the exact poses fern's photometric optimum halves with
 # twice the pixels (1.04 -> 0.56 deg at 32 samples, stop 25). From identity, rotation deg / translation x100 /
-# ate_rel, seeds 0-3: fern 0.73 / 7.2 / 0.021, 0.92 / 5.8 / 0.016, 2.50 / 10.0 / 0.022, 0.70 / 5.15 / 0.0129 ->
-# 0.47 / 5.02 / 0.0145, 0.74 / 4.82 / 0.0131, 1.43 / 7.60 / 0.0170, 0.39 / 4.43 / 0.0137 (two seeds under the
-# goal's 0.5), 1.1-1.3x the time; NeRF-- on fern s0 3.17 / 13.7 / 0.031 -> 1.71 / 9.16 / 0.022 (focal x0.995 ->
-# x0.968). The cost: synthetic-forward (its texture is noise down to about a pixel at 504 px) gets worse, s0-s3
-# 1.21 / 1.30 / 1.24 / 1.15 -> 1.77 / 2.12 / 1.79 / 1.71 deg. Blurred targets early or a 256 grid level win it
-# back but lose fern (methods/nerf/README.md, stop 26); max_size=100 is the old run. The box keeps 100 px: lego
-# meets its goal there.
+# ate_rel, seeds 0-3: fern 0.73 / 7.2 / 0.021, 0.92 / 5.8 / 0.016, 2.50 / 10.0 / 0.022, 0.70 / 5.15 / 0.0129 -> 0.47
+# / 5.02 / 0.0145, 0.74 / 4.82 / 0.0131, 1.43 / 7.60 / 0.0170, 0.39 / 4.43 / 0.0137 (two seeds under the goal's 0.5),
+# 1.1-1.3x the time; NeRF-- (32 late samples) on fern s0 3.17 / 13.7 / 0.031 -> 1.71 / 9.16 / 0.022 (focal x0.995 ->
+# x0.968). The cost: synthetic-forward (its texture is noise down to about a pixel at 504 px) gets worse, s0-s3 1.21
+# / 1.30 / 1.24 / 1.15 -> 1.77 / 2.12 / 1.79 / 1.71 deg. Blurred targets early or a 256 grid level win it back but
+# lose fern (methods/nerf/README.md, stop 26); max_size=100 is the old run. The box keeps 100 px: lego meets its goal
+# there. Then n_samples_late 48 (stop 26; was 32), at 200 px: fern s0-s3 0.47 / 0.74 / 1.43 / 0.39 -> 0.47 / 0.67 /
+# 1.30 / 0.15 deg (translation x100 5.02 / 4.82 / 7.60 / 4.43 -> 4.59 / 4.19 / 6.62 / 4.13, and ate_rel down on all
+# four), synthetic-forward s0-s3 1.77 / 2.12 / 1.79 / 1.71 -> 1.60 / 1.95 / 1.69 / 1.64, the quadrature's tilt again
+# (stop 23); 1.25-1.4x the time of 32 (770-855 s a run, two side by side).
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
             "lr_pose_end": 2e-4, "n_samples_late": 0, "max_size": 100},
     "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
-            "lr_pose_end": 2e-3, "n_samples_late": 32, "max_size": 200},
+            "lr_pose_end": 2e-3, "n_samples_late": 48, "max_size": 200},
 }
 
 
