@@ -224,6 +224,10 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
     assert resolve_auto(cfg, "ndc")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 10)
     assert resolve_auto(cfg, "box")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 100)
     assert resolve_auto({**cfg, "lr_pose_end": 1e-5}, "ndc")["lr_pose_end"] == 1e-5
+    # the method resolves once (it needs max_size before the images exist) and hands the trainer the result:
+    # resolving that again must change nothing (a resolved n_samples must not turn the late samples off)
+    for kind in ("box", "ndc"):
+        assert resolve_auto(resolve_auto(cfg, kind), kind) == resolve_auto(cfg, kind)
     tiny = {**cfg, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8]}
     n, h, w = 4, 12, 12
     images = np.random.default_rng(0).uniform(0, 1, (n, h, w, 3)).astype(np.float32)

@@ -300,7 +300,10 @@ class NerfBase(Method):
             with timer("prepare"):
                 kind, why = (opts.space, "as set") if opts.space != "auto" else choose_space(
                     opts.init, inputs.bounds is not None, init_poses[train])
-                max_size = int(resolve_auto(self.config, kind)["max_size"])
+                # the autos of this field space, resolved once: max_size is needed before the images exist, and the
+                # trainer gets the resolved config (its own resolve_auto is then a no-op)
+                resolved = resolve_auto(self.config, kind)
+                max_size = int(resolved["max_size"])
                 images, K = self._prepare_images(inputs, K_scene, max_size)
                 c, s = (np.zeros(3), 1.0)
                 near_far = None
@@ -338,7 +341,7 @@ class NerfBase(Method):
                 # fern this is what the dataset's units gave, near 15.3: 1.79 deg, against 6.99 deg with 1);
                 # 1 in the box (cameras ~4 from the centre), where lego was tuned
                 trans_scale = opts.pose_trans_scale or (1.0 / NDC_STEP_UNITS if kind == "ndc" else 1.0)
-                config = {**self.config, "pose_trans_scale": trans_scale}
+                config = {**resolved, "pose_trans_scale": trans_scale}
                 trainer = NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, self.seed,
                                       self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
             view = int(np.flatnonzero(train)[len(np.flatnonzero(train)) // 2])
