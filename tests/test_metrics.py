@@ -385,3 +385,29 @@ def test_without_reference_only_counts():
     assert all(out[key] is None for key in m.METRIC_KEYS if key not in ("n_registered", "registration_rate"))
     with pytest.raises(ValueError):
         m.rpe_pairs(np.ones(4, bool), delta=0)
+
+
+def test_barf_rotation_modes_recover_a_common_rotation_and_a_toe_gain():
+    # a forward-facing 5 x 4 grid of cameras (world axes = the mean camera's), each turned by a common rotation
+    # (pitch 0.6, yaw -0.3, roll 0.2 deg) and toed out by 0.25 deg per unit of offset, one camera also by 0.5 deg
+    # of its own: the modes come back, the remainder is that camera's alone
+    rng = np.random.default_rng(0)
+    xs, ys = np.meshgrid(np.linspace(-2, 2, 5), np.linspace(-1, 1, 4))
+    centres = np.column_stack([xs.ravel(), ys.ravel(), 0.1 * rng.standard_normal(20)])
+    ref = np.stack([g.make_pose(g.so3_exp(np.radians(rng.normal(0, 2, 3))), c) for c in centres])
+    common, toe = np.array([0.6, -0.3, 0.2]), 0.25
+    own = np.zeros((20, 3))
+    own[7] = [0.0, 0.0, 0.5]
+    est = ref.copy()
+    for i, c in enumerate(centres - centres.mean(0)):
+        # offset c in the camera's axes is (nearly) c itself: every camera looks within a few degrees of +z
+        w = common + toe * np.array([-c[1], c[0], 0.0]) + own[i]
+        est[i, :3, :3] = ref[i, :3, :3] @ g.so3_exp(np.radians(w))
+    modes = m.barf_rotation_modes(est, ref)
+    np.testing.assert_allclose(modes["common_deg"], common, atol=0.03)
+    assert modes["toe_deg_per_unit"] == pytest.approx(toe, abs=0.01)
+    assert modes["remainder_deg"][7] == pytest.approx(0.5, abs=0.05)
+    assert np.delete(modes["remainder_deg"], 7).max() < 0.06
+    # no error, no modes
+    exact = m.barf_rotation_modes(ref, ref)
+    assert np.abs(exact["common_deg"]).max() < 1e-9 and abs(exact["toe_deg_per_unit"]) < 1e-9

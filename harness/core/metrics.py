@@ -18,8 +18,10 @@ from harness.core.geometry import (
     apply_sim3_to_poses,
     camera_centres,
     invert_pose,
+    project_rotation,
     rotation_angle,
     rotation_angle_between,
+    so3_log,
     umeyama_alignment,
 )
 
@@ -158,6 +160,36 @@ def barf_errors(
     rot = np.degrees(rotation_angle_between(aligned_cw[:, :3, :3], ref_cw[:, :3, :3]))
     trans = np.linalg.norm(aligned_cw[:, :3, 3] - ref_cw[:, :3, 3], axis=-1)
     return rot, trans
+
+
+def barf_rotation_modes(
+    est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, registered: np.ndarray | None = None
+) -> dict:
+    """BARF's rotation errors split into the two modes a forward-facing capture constrains weakly, and the rest.
+
+    After `barf_alignment` (centres only), each registered camera's residual rotation w_i = log(R_ref_i^T
+    R_aligned_i) (camera axes, degrees) is fitted as w_0 + B c_i, where c_i is the camera's reference centre
+    offset from the mean centre in the mean reference camera's axes (x, y: across the view) and B (3, 2) a
+    least-squares gain. Returned:
+    - "common_deg" (3,): w_0, the rotation every camera shares (x = pitch, y = yaw, z = roll): the centre
+      layout turned against the orientations, which moves the cameras along their optical axes only;
+    - "toe_deg_per_unit": (B_yx - B_xy) / 2, each camera turned about the axis across its offset by this much
+      per reference unit of offset (> 0: away from the others). To first order it images the same as the scene
+      with every disparity (1 / depth) lower by this gain in radians;
+    - "remainder_deg" (M,): |w_i - w_0 - B c_i|, what the two modes (and B's other entries) leave per camera.
+    """
+    est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
+    R, t, s = barf_alignment(est, ref, reg)
+    aligned = apply_sim3_to_poses(est[reg], R, t, s)
+    ref = ref[reg]
+    w = np.degrees(np.stack([so3_log(r.T @ a) for r, a in zip(ref[:, :3, :3], aligned[:, :3, :3])]))
+    R_mean = project_rotation(ref[:, :3, :3].mean(0))
+    offsets = (ref[:, :3, 3] - ref[:, :3, 3].mean(0)) @ R_mean  # rows: offsets in the mean camera's axes
+    A = np.column_stack([np.ones(len(w)), offsets[:, :2]])
+    coef = np.linalg.lstsq(A, w, rcond=None)[0]  # (3, 3): rows w_0, d w / d c_x, d w / d c_y
+    remainder = np.linalg.norm(w - A @ coef, axis=1)
+    return {"common_deg": coef[0], "toe_deg_per_unit": float((coef[1, 1] - coef[2, 0]) / 2),
+            "remainder_deg": remainder}
 
 
 def relative_rotation_errors(

@@ -1,0 +1,55 @@
+"""Where a forward-facing run's rotation error lies: BARF's error split into its two weak modes and the rest.
+
+    .venv/bin/python benchmarks/pose_modes.py RUN.json|RUN.npz|FOLDER ...
+
+For each run (the .npz beside a results JSON; a folder is searched for them) prints BARF's rotation / translation
+x100, then `harness.core.metrics.barf_rotation_modes`: the rotation every camera shares after BARF's centres-only
+alignment (pitch, yaw, roll about the mean camera's x, y, z), the toe gain (each camera turned away from the
+others by this much per reference unit of its offset; to first order the same images as every disparity lower by
+it in radians), and the mean per-camera remainder. On fern from identity (stop 27) the two modes hold all but
+0.08-0.09 deg of each camera's error. Needs the reference poses the run's .npz carries (`ref_world_from_cam`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def run_files(paths: list[str]) -> list[Path]:
+    """The .npz of every run named: a .json or .npz itself, or every .npz under a folder (sorted)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        out += sorted(p.rglob("*.npz")) if p.is_dir() else [p.with_suffix(".npz")]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from harness.core.metrics import barf_errors, barf_rotation_modes
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="RUN.json, RUN.npz or a folder of runs")
+    args = parser.parse_args(argv)
+    print("| run | rotation ° | translation x100 | pitch ° | yaw ° | roll ° | toe °/unit | remainder ° |")
+    print("|---|---|---|---|---|---|---|---|")
+    for npz in run_files(args.runs):
+        try:
+            with np.load(npz) as data:
+                est, reg = data["world_from_cam"], data["registered"].astype(bool)
+                ref = data["ref_world_from_cam"]
+        except (OSError, KeyError, ValueError) as exc:
+            print(f"{npz}: not a run's poses file with reference poses ({exc})", file=sys.stderr)
+            return 2
+        rot, trans = barf_errors(est, ref, reg)
+        modes = barf_rotation_modes(est, ref, reg)
+        pitch, yaw, roll = modes["common_deg"]
+        print(f"| {npz.stem} | {rot.mean():.3f} | {100 * trans.mean():.2f} | {pitch:+.2f} | {yaw:+.2f} | "
+              f"{roll:+.2f} | {modes['toe_deg_per_unit']:+.3f} | {modes['remainder_deg'].mean():.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
