@@ -10,7 +10,7 @@ import torch
 
 from harness.core.geometry import invert_pose, intrinsics_matrix, look_at, project, se3_exp as se3_exp_np
 from harness.core.method import run_on_scene
-from harness.core.metrics import barf_errors
+from harness.core.metrics import barf_errors, barf_rotation_modes
 from harness.core.recorder import NullRecorder
 from harness.core.scene import InitialEstimate, Provenance, Scene
 from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
@@ -497,14 +497,23 @@ def test_recording_has_camera_steps_renders_and_curves(tmp_path):
     path = tmp_path / "barf.rrd"
     with Recorder(path, method="barf") as rec:
         probe = run_probe(scene, rec)
-        run_on_scene(Barf.create("default", **{**REDUCED, "render_every": 10}, init="noise"), scene, rec, probe)
+        result = run_on_scene(Barf.create("default", **{**REDUCED, "render_every": 10}, init="noise"), scene, rec,
+                              probe)
     rows = read_rrd_rows(path)
     view = 2  # the middle training image
     for entity in ["metrics/eval/barf_rot_deg", "metrics/loss", "metrics/psnr_train", "metrics/c2f_alpha",
-                   f"render/{view}/rgb", f"render/{view}/depth", "raw/barf/cameras"]:
+                   "metrics/modes/barf_common_deg", "metrics/modes/barf_toe_deg_per_unit",
+                   "metrics/modes/barf_remainder_deg", f"render/{view}/rgb", f"render/{view}/depth",
+                   "raw/barf/cameras"]:
         assert rows.get(entity, {}).get("step", 0) >= 2, entity
     curve = probe.summary()["curves"]["barf"]
     assert curve["step"] == [0, 10, 20] and all(np.isfinite(curve["barf_rot_deg"]))
+    # the last point of the rotation error's split is the returned poses' split
+    final = barf_rotation_modes(result.world_from_cam, scene.world_from_cam, result.registered)
+    assert curve["barf_toe_deg_per_unit"][-1] == pytest.approx(final["toe_deg_per_unit"], rel=1e-4, abs=1e-6)
+    assert [curve[f"barf_{a}_deg"][-1] for a in ("pitch", "yaw", "roll")] == pytest.approx(final["common_deg"],
+                                                                                          rel=1e-4, abs=1e-6)
+    assert curve["barf_common_deg"][-1] == pytest.approx(np.linalg.norm(final["common_deg"]), rel=1e-4, abs=1e-6)
 
 
 def test_refinement_lowers_the_pose_error():

@@ -7,6 +7,8 @@ pose-error curves along `step`, and what `evaluate` callbacks return).
 Logged to the recording (at the method's current frame/step):
     metrics/eval/flow_epe_px, metrics/eval/pair_rot_err_deg, metrics/eval/pair_tdir_err_deg (consecutive pairs),
     metrics/eval/<protocol>_<name> for pose curves (barf_rot_deg, barf_trans_x100, ate_rel, rot_err_deg),
+    metrics/modes/barf_common_deg, barf_toe_deg_per_unit, barf_remainder_deg: where BARF's rotation error lies
+    (harness.core.metrics.barf_rotation_modes; the curves also keep barf_pitch_deg, barf_yaw_deg, barf_roll_deg),
     pair/ref_j and pair/baseline_ref: the reference camera j in camera i's frame, at unit baseline (grey).
 """
 
@@ -20,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from harness.core.geometry import invert_pose, rotation_angle_between
-from harness.core.metrics import barf_errors, evaluate_poses, translation_direction_error_deg
+from harness.core.metrics import barf_errors, barf_rotation_modes, evaluate_poses, translation_direction_error_deg
 from harness.core.scene import Reference
 
 REF_COLOR = (150, 150, 150)
@@ -104,7 +106,8 @@ class RunProbe:
               protocol: str = "ate") -> None:
         """Score the current poses (N, 4, 4), method frame, and keep the curve.
 
-        protocol "barf": BARF's rotation (deg) and translation (x100) errors over `registered`;
+        protocol "barf": BARF's rotation (deg) and translation (x100) errors over `registered`, and the rotation
+        error's split into its common rotation, toe gain and per-camera remainder (barf_rotation_modes);
         "ate": ate_rel and rot_err_deg after the Sim(3) alignment.
         """
         if not self.active:
@@ -112,18 +115,33 @@ class RunProbe:
         with self._timed():
             ref = self.reference.world_from_cam
             reg = np.asarray(registered, bool)
+            modes: dict[str, float] = {}
             if protocol == "barf":
                 rot, trans = barf_errors(world_from_cam, ref, reg)
                 values = {"barf_rot_deg": float(rot.mean()), "barf_trans_x100": float(100 * trans.mean())}
+                # where that rotation error lies (metrics.barf_rotation_modes): on a forward-facing capture the
+                # common rotation and the toe gain are the weakly constrained modes, slow to settle along a run
+                split = barf_rotation_modes(world_from_cam, ref, reg)
+                modes = {"barf_common_deg": float(np.linalg.norm(split["common_deg"])),
+                         "barf_toe_deg_per_unit": split["toe_deg_per_unit"],
+                         "barf_remainder_deg": float(split["remainder_deg"].mean())}
+                values.update({f"barf_{axis}_deg": float(v) for axis, v in zip(("pitch", "yaw", "roll"),
+                                                                                split["common_deg"])})
             else:
                 m = evaluate_poses(world_from_cam, ref, reg)
                 values = {"ate_rel": m["ate_rel"], "rot_err_deg": m["rot_err_deg"]}
             curve = self._curves.setdefault(protocol, {"step": []})
             curve["step"].append(step)
-            for key, value in values.items():
+            for key, value in {**values, **modes}.items():
                 curve.setdefault(key, []).append(None if value is None or not np.isfinite(value) else float(value))
+            for key in ("barf_rot_deg", "barf_trans_x100", "ate_rel", "rot_err_deg"):
+                value = values.get(key)
                 if value is not None and np.isfinite(value):
                     self.recorder.log_scalar(f"eval/{key}", float(value))
+            # in the metrics tab, not under the comparison (eval/...): a plot each beside the method's own curves
+            for key, value in modes.items():
+                if np.isfinite(value):
+                    self.recorder.log_scalar(f"modes/{key}", value)
 
     def evaluate(self, name: str, fn: Callable[[Reference], dict]) -> None:
         """Run `fn(reference) -> dict` as evaluation (timed as the probe's, stored under "evaluation"[name]).
