@@ -493,8 +493,7 @@ def test_toe_turns_the_cameras_apart_and_the_field_back_so_the_images_barely_cha
 
     with torch.no_grad():
         base = render(tr.poses.all())
-        tr.poses.toe.fill_(0.1 / tr.poses.toe_scale)
-        assert float(tr.poses.toe_gain()) == pytest.approx(0.1)
+        tr.poses.toe.fill_(0.1)
         turned = tr.poses.all()
         both = render(turned)
         tr.poses.toe.fill_(0.0)

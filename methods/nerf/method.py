@@ -359,7 +359,7 @@ class NerfBase(Method):
                            "lr_pose_end": float(trainer.cfg["lr_pose_end"]), "max_size": max_size,
                            "train_size": [int(trainer.h), int(trainer.w)],
                            "pose_layout": bool(trainer.cfg["pose_layout"]),
-                           **({"pose_toe": float(trainer.poses.toe_gain())} if trainer.poses.toe is not None else {}),
+                           **({"pose_toe": float(trainer.poses.toe)} if trainer.poses.toe is not None else {}),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:

@@ -86,15 +86,12 @@ class PoseCorrections(torch.nn.Module):
     learned scalar: every free camera turns away from the reference camera's axis by toe radians per unit of its
     centre's offset across that axis (about the ref-frame axis (-c_y, c_x, 0) for offset c). With the field's
     disparities lowered by the same toe (NerfTrainer._field_coords) the images stay the same to first order: the
-    other forward-facing weak mode (metrics.barf_rotation_modes), as one coordinate. The parameter `toe` is the
-    gain / toe_scale: one scalar fed by every ray has a steady gradient, so Adam moves it by its full learning
-    rate each step, and at the pose lr (2e-2 .. 2e-3 rad) the gain would swing by more than the error it is for.
+    other forward-facing weak mode (metrics.barf_rotation_modes), as one coordinate.
     forward(indices (R,)) -> world_from_cam (R, 4, 4) float32, differentiable in the corrections.
     """
 
     def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray, pivot_depth: np.ndarray | None = None,
-                 trans_scale: float = 1.0, layout: bool = False, toe_frame: np.ndarray | None = None,
-                 toe_scale: float = 1.0 / 16.0):
+                 trans_scale: float = 1.0, layout: bool = False, toe_frame: np.ndarray | None = None):
         super().__init__()
         n = len(world_from_cam_init)
         self.register_buffer("init", torch.as_tensor(np.asarray(world_from_cam_init), dtype=torch.float32))
@@ -114,17 +111,12 @@ class PoseCorrections(torch.nn.Module):
         held = np.asarray(fixed, bool)
         self.register_buffer("anchor_idx", torch.as_tensor(np.flatnonzero(held if held.any() else np.ones(n, bool))))
         self.toe = torch.nn.Parameter(torch.zeros(())) if toe_frame is not None else None
-        self.toe_scale = float(toe_scale)
         if toe_frame is not None:
             self.register_buffer("world_from_ref", torch.as_tensor(np.asarray(toe_frame), dtype=torch.float32))
 
     def twists(self) -> torch.Tensor:
         """The corrections (N, 6) [rho, omega] in scene units and radians (zero for fixed images)."""
         return self.xi * self.scale * self.free
-
-    def toe_gain(self) -> torch.Tensor | None:
-        """The toe (radians per unit of offset; scalar tensor), or None without a toe_frame."""
-        return None if self.toe is None else self.toe * self.toe_scale
 
     def all(self) -> torch.Tensor:
         """Current world_from_cam (N, 4, 4)."""
@@ -142,7 +134,7 @@ class PoseCorrections(torch.nn.Module):
             # their centres
             offset = (pose[:, :3, 3].detach() - t_ref) @ R_ref
             axis_ref = torch.stack([-offset[:, 1], offset[:, 0], torch.zeros_like(offset[:, 0])], -1)
-            omega = (self.toe_gain() * axis_ref * self.free) @ R_ref.T  # world axes
+            omega = (self.toe * axis_ref * self.free) @ R_ref.T  # world axes
             turn = se3_exp(torch.cat([torch.zeros_like(omega), omega], -1))[:, :3, :3]
             pose = torch.cat([torch.cat([turn @ pose[:, :3, :3], pose[:, :3, 3:]], -1), pose[:, 3:]], -2)
         return pose

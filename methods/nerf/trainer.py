@@ -350,7 +350,7 @@ class NerfTrainer:
         if self.poses.toe is not None:
             # the toe's other half: the field's content at disparity d (ndc z = 1 - 2 near d) is rendered at d - toe
             # (ndc z + 2 near toe), farther as the cameras turn apart, so the images stay the same to first order
-            x = torch.cat([x[..., :2], x[..., 2:] - 2.0 * sp.near * self.poses.toe_gain()], -1)
+            x = torch.cat([x[..., :2], x[..., 2:] - 2.0 * sp.near * self.poses.toe], -1)
         return x
 
     def _query_field(self, x: torch.Tensor, alpha: float, keep: torch.Tensor | None):
