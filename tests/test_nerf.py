@@ -456,60 +456,6 @@ def test_layout_rotation_turns_the_free_centres_about_their_anchor_and_finds_a_t
             assert float(tr.poses.layout.detach().abs().sum()) > 0  # stepped
 
 
-class _TexturedSlab(torch.nn.Module):
-    """ndc field: an opaque slab at ndc z in [-0.3, -0.1] (disparity 0.55..0.65 of near) with a smooth texture."""
-
-    n_c2f = 1
-
-    def forward(self, x: torch.Tensor, alpha: float):
-        inside = ((x[:, 2] > -0.3) & (x[:, 2] < -0.1)).float()
-        tex = 0.5 + 0.4 * torch.sin(6.0 * x[:, :1]) * torch.cos(5.0 * x[:, 1:2])
-        return 40.0 * inside, tex.expand(-1, 3)
-
-
-def test_toe_turns_the_cameras_apart_and_the_field_back_so_the_images_barely_change():
-    """pose_toe: the toe turns each free camera away from the reference axis by toe rad per unit of its offset
-    (what metrics.barf_rotation_modes measures as the toe gain) and lowers the field's disparities by the toe. The
-    two halves cancel to first order: the images change far less than with the cameras turned alone. The trainer
-    steps the toe with the poses."""
-    n, h, w = 5, 24, 24
-    offsets = np.array([[0, 0], [0.3, 0], [-0.3, 0], [0, 0.3], [0, -0.3]])
-    init = np.repeat(np.eye(4)[None], n, 0)
-    init[:, :2, 3] = offsets
-    K = np.repeat(intrinsics_matrix(30.0, 30.0, 11.5, 11.5)[None], n, 0)
-    cfg = Barf.resolve("default", {"n_rays": 64, "n_samples": 64, "n_samples_late": 0, "grid_resolutions": [4, 8],
-                                   "pose_toe": True, "edge_fraction": 0.0}).to_dict()
-    space = Space("ndc", near=1.0, far=float("inf"), ref_from_world=torch.eye(4), focal=30.0, width=w, height=h)
-    fixed = np.array([True, False, False, False, False])
-    tr = NerfTrainer(cfg, np.full((n, h, w, 3), 0.5, np.float32), K, init, np.ones(n, bool), fixed, space, "cpu", 0,
-                     True, False, False)
-    tr.field = _TexturedSlab()
-    idx = torch.arange(1, n).repeat_interleave(h * w)
-    pix = torch.arange(h * w).repeat(n - 1)
-
-    def render(poses):
-        with torch.no_grad():
-            return tr.render_rays(tr.uv[pix], idx, poses[idx], tr.intrinsics(idx), False, 1.0)["rgb"]
-
-    with torch.no_grad():
-        base = render(tr.poses.all())
-        tr.poses.toe.fill_(0.1)
-        turned = tr.poses.all()
-        both = render(turned)
-        tr.poses.toe.fill_(0.0)
-        turned_only = render(turned)  # the same turned cameras, the field left where it was
-    moved_alone = (turned_only - base).abs().mean()
-    assert moved_alone > 0.01  # turning the cameras alone does change the images
-    assert (both - base).abs().mean() < 0.2 * moved_alone
-    # the metric reads the toe back (degrees per unit of offset), the fixed reference camera does not turn
-    modes = barf_rotation_modes(turned.double().numpy(), init)
-    assert modes["toe_deg_per_unit"] == pytest.approx(math.degrees(0.1), rel=0.05)
-    assert np.allclose(turned[0].numpy(), init[0], atol=1e-6)
-    tr.step()
-    assert any(p is tr.poses.toe for g in tr.opt_pose.param_groups for p in g["params"])
-    assert float(tr.poses.toe.detach().abs()) > 0  # stepped
-
-
 def test_grid_level_weights_keep_the_coarsest_level_open():
     from methods.nerf.field import level_weights
 

@@ -123,10 +123,6 @@ class NerfOptions(Options):
                                "keeps their orientations: the forward-facing weak mode as one coordinate "
                                "(poses.PoseCorrections; off by default: it helps barf on fern a little, ties on "
                                "synthetic-forward and hurts NeRF--; methods/nerf/README.md, stop 25)")
-    pose_toe: bool = option(False, "ndc: one more learned scalar that turns every free camera away from the "
-                            "reference camera's axis in proportion to its offset and lowers the field's "
-                            "disparities by as much (the same images to first order): the other forward-facing "
-                            "weak mode (metrics.barf_rotation_modes) as one coordinate (poses.PoseCorrections)")
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
@@ -359,7 +355,6 @@ class NerfBase(Method):
                            "lr_pose_end": float(trainer.cfg["lr_pose_end"]), "max_size": max_size,
                            "train_size": [int(trainer.h), int(trainer.w)],
                            "pose_layout": bool(trainer.cfg["pose_layout"]),
-                           **({"pose_toe": float(trainer.poses.toe)} if trainer.poses.toe is not None else {}),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
             if near_far is not None:

@@ -82,16 +82,11 @@ class PoseCorrections(torch.nn.Module):
     mode, the centre layout tilting against the orientations, which in the per-camera twists is 6N small, noisy
     coordinates (each camera moving along its optical axis in proportion to its offset) and here one that Adam
     steps at full size.
-    toe_frame: a (4, 4) world_from_ref (ndc: the field's reference camera), or None. Then `toe` is one more
-    learned scalar: every free camera turns away from the reference camera's axis by toe radians per unit of its
-    centre's offset across that axis (about the ref-frame axis (-c_y, c_x, 0) for offset c). With the field's
-    disparities lowered by the same toe (NerfTrainer._field_coords) the images stay the same to first order: the
-    other forward-facing weak mode (metrics.barf_rotation_modes), as one coordinate.
     forward(indices (R,)) -> world_from_cam (R, 4, 4) float32, differentiable in the corrections.
     """
 
     def __init__(self, world_from_cam_init: np.ndarray, fixed: np.ndarray, pivot_depth: np.ndarray | None = None,
-                 trans_scale: float = 1.0, layout: bool = False, toe_frame: np.ndarray | None = None):
+                 trans_scale: float = 1.0, layout: bool = False):
         super().__init__()
         n = len(world_from_cam_init)
         self.register_buffer("init", torch.as_tensor(np.asarray(world_from_cam_init), dtype=torch.float32))
@@ -110,9 +105,6 @@ class PoseCorrections(torch.nn.Module):
         # step (the gauge does not change during a run, and a per-step test of it is a device sync on a GPU)
         held = np.asarray(fixed, bool)
         self.register_buffer("anchor_idx", torch.as_tensor(np.flatnonzero(held if held.any() else np.ones(n, bool))))
-        self.toe = torch.nn.Parameter(torch.zeros(())) if toe_frame is not None else None
-        if toe_frame is not None:
-            self.register_buffer("world_from_ref", torch.as_tensor(np.asarray(toe_frame), dtype=torch.float32))
 
     def twists(self) -> torch.Tensor:
         """The corrections (N, 6) [rho, omega] in scene units and radians (zero for fixed images)."""
@@ -121,23 +113,14 @@ class PoseCorrections(torch.nn.Module):
     def all(self) -> torch.Tensor:
         """Current world_from_cam (N, 4, 4)."""
         pose = self.init @ self.pivot @ se3_exp(self.twists()) @ self.pivot_inv
-        if self.layout is not None:
-            R = se3_exp(torch.cat([self.layout.new_zeros(3), self.layout]))[:3, :3]
-            centres = pose[:, :3, 3]
-            anchor = centres.index_select(0, self.anchor_idx).mean(0)
-            turned = anchor + (centres - anchor) @ R.T
-            centres = torch.where(self.free > 0, turned, centres)  # fixed cameras (free = 0) stay
-            pose = torch.cat([torch.cat([pose[:, :3, :3], centres[..., None]], -1), pose[:, 3:]], -2)
-        if self.toe is not None:
-            R_ref, t_ref = self.world_from_ref[:3, :3], self.world_from_ref[:3, 3]
-            # offsets in the reference camera's axes, as constants: the toe turns the cameras, it does not pull on
-            # their centres
-            offset = (pose[:, :3, 3].detach() - t_ref) @ R_ref
-            axis_ref = torch.stack([-offset[:, 1], offset[:, 0], torch.zeros_like(offset[:, 0])], -1)
-            omega = (self.toe * axis_ref * self.free) @ R_ref.T  # world axes
-            turn = se3_exp(torch.cat([torch.zeros_like(omega), omega], -1))[:, :3, :3]
-            pose = torch.cat([torch.cat([turn @ pose[:, :3, :3], pose[:, :3, 3:]], -1), pose[:, 3:]], -2)
-        return pose
+        if self.layout is None:
+            return pose
+        R = se3_exp(torch.cat([self.layout.new_zeros(3), self.layout]))[:3, :3]
+        centres = pose[:, :3, 3]
+        anchor = centres.index_select(0, self.anchor_idx).mean(0)
+        turned = anchor + (centres - anchor) @ R.T
+        centres = torch.where(self.free > 0, turned, centres)  # fixed cameras (free = 0) stay
+        return torch.cat([torch.cat([pose[:, :3, :3], centres[..., None]], -1), pose[:, 3:]], -2)
 
     def forward(self, indices: torch.Tensor) -> torch.Tensor:
         # one exponential per camera, then a gather per ray (R rays share N << R cameras)

@@ -153,18 +153,14 @@ class NerfTrainer:
         # opacity = 1 - exp(-sigma delta) depends on the unit delta is measured in: the field's density activation
         # and learning rate were tuned at one unit, so ndc measures the intervals in units of near / this
         self.delta_scale = float(config.get("ndc_density_scale", 1.0)) if space.kind == "ndc" else 1.0
-        toe_frame = None
-        if bool(self.cfg.get("pose_toe", False)) and space.kind == "ndc" and refine_poses:
-            toe_frame = torch.linalg.inv(space.ref_from_world.double()).cpu().numpy()
         self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth,
-                                     self.trans_scale, bool(self.cfg.get("pose_layout", False)),
-                                     toe_frame).to(self.device)
+                                     self.trans_scale, bool(self.cfg.get("pose_layout", False))).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
         self.background = 1.0 if config["white_background"] else None
         # not fused=True: 1.0 against 3.0 ms a step on one core, but no end-to-end gain measurable, and the rounding
         # change alone turned synthetic-forward from identity (tiny, seed 0) from 2.4 deg into a 14.4 deg failure
         self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
-        pose_params = [self.poses.xi] + [p for p in (self.poses.layout, self.poses.toe) if p is not None] \
+        pose_params = [self.poses.xi] + ([self.poses.layout] if self.poses.layout is not None else []) \
             + ([self.log_focal] if learn_focal else [])
         self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
         self.it = 0
@@ -347,10 +343,6 @@ class NerfTrainer:
         x = ndc_from_points(p_ref, sp.focal, sp.width, sp.height, sp.near)
         if sp.ndc_extent != 1.0:
             x = torch.cat([x[..., :2] / sp.ndc_extent, x[..., 2:]], -1)
-        if self.poses.toe is not None:
-            # the toe's other half: the field's content at disparity d (ndc z = 1 - 2 near d) is rendered at d - toe
-            # (ndc z + 2 near toe), farther as the cameras turn apart, so the images stay the same to first order
-            x = torch.cat([x[..., :2], x[..., 2:] - 2.0 * sp.near * self.poses.toe], -1)
         return x
 
     def _query_field(self, x: torch.Tensor, alpha: float, keep: torch.Tensor | None):
