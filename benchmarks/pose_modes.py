@@ -19,11 +19,15 @@ from pathlib import Path
 import numpy as np
 
 
-def run_files(paths: list[str]) -> list[Path]:
-    """The .npz of every run named: a .json or .npz itself, or every .npz under a folder (sorted)."""
-    out: list[Path] = []
+def run_files(paths: list[str]) -> list[tuple[str, Path]]:
+    """(label, .npz) of every run named: a .json or .npz itself (labelled by its name), or every .npz under a
+    folder (sorted; labelled by its path from the folder's parent, e.g. `f2_lrf6/fern/barf/RUN`)."""
+    out: list[tuple[str, Path]] = []
     for p in map(Path, paths):
-        out += sorted(p.rglob("*.npz")) if p.is_dir() else [p.with_suffix(".npz")]
+        if p.is_dir():
+            out += [(str(f.relative_to(p.parent).with_suffix("")), f) for f in sorted(p.rglob("*.npz"))]
+        else:
+            out.append((p.stem, p.with_suffix(".npz")))
     return out
 
 
@@ -33,20 +37,22 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="RUN.json, RUN.npz or a folder of runs")
     args = parser.parse_args(argv)
-    print("| run | rotation ° | translation x100 | pitch ° | yaw ° | roll ° | toe °/unit | remainder ° |")
-    print("|---|---|---|---|---|---|---|---|")
-    for npz in run_files(args.runs):
+    loaded = []
+    for label, npz in run_files(args.runs):  # every file read before anything is printed
         try:
             with np.load(npz) as data:
-                est, reg = data["world_from_cam"], data["registered"].astype(bool)
-                ref = data["ref_world_from_cam"]
+                loaded.append((label, data["world_from_cam"], data["ref_world_from_cam"],
+                               data["registered"].astype(bool)))
         except (OSError, KeyError, ValueError) as exc:
             print(f"{npz}: not a run's poses file with reference poses ({exc})", file=sys.stderr)
             return 2
+    print("| run | rotation ° | translation x100 | pitch ° | yaw ° | roll ° | toe °/unit | remainder ° |")
+    print("|---|---|---|---|---|---|---|---|")
+    for label, est, ref, reg in loaded:
         rot, trans = barf_errors(est, ref, reg)
         modes = barf_rotation_modes(est, ref, reg)
         pitch, yaw, roll = modes["common_deg"]
-        print(f"| {npz.stem} | {rot.mean():.3f} | {100 * trans.mean():.2f} | {pitch:+.2f} | {yaw:+.2f} | "
+        print(f"| {label} | {rot.mean():.3f} | {100 * trans.mean():.2f} | {pitch:+.2f} | {yaw:+.2f} | "
               f"{roll:+.2f} | {modes['toe_deg_per_unit']:+.3f} | {modes['remainder_deg'].mean():.2f} |")
     return 0
 
