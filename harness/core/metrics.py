@@ -145,6 +145,15 @@ def barf_alignment(
     return R, mu_ref - s * R @ mu_est, s
 
 
+def _barf_aligned(
+    est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, registered: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(estimate after `barf_alignment`, reference), both world_from_cam (M, 4, 4) of the registered images."""
+    est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
+    R, t, s = barf_alignment(est, ref, reg)
+    return apply_sim3_to_poses(est[reg], R, t, s), ref[reg]
+
+
 def barf_errors(
     est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, registered: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -153,10 +162,8 @@ def barf_errors(
     The translation error compares world-to-camera translations, |t_cw_aligned - t_cw_ref| with
     t_cw = -R_cw C, in reference units (BARF reports the mean x100). M = number of registered images.
     """
-    est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
-    R, t, s = barf_alignment(est, ref, reg)
-    aligned_cw = invert_pose(apply_sim3_to_poses(est[reg], R, t, s))
-    ref_cw = invert_pose(ref[reg])
+    aligned, ref = _barf_aligned(est_world_from_cam, ref_world_from_cam, registered)
+    aligned_cw, ref_cw = invert_pose(aligned), invert_pose(ref)
     rot = np.degrees(rotation_angle_between(aligned_cw[:, :3, :3], ref_cw[:, :3, :3]))
     trans = np.linalg.norm(aligned_cw[:, :3, 3] - ref_cw[:, :3, 3], axis=-1)
     return rot, trans
@@ -178,11 +185,8 @@ def barf_rotation_modes(
       with every disparity (1 / depth) lower by this gain in radians;
     - "remainder_deg" (M,): |w_i - w_0 - B c_i|, what the two modes (and B's other entries) leave per camera.
     """
-    est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
-    R, t, s = barf_alignment(est, ref, reg)
-    aligned = apply_sim3_to_poses(est[reg], R, t, s)
-    ref = ref[reg]
-    w = np.degrees(np.stack([so3_log(r.T @ a) for r, a in zip(ref[:, :3, :3], aligned[:, :3, :3])]))
+    aligned, ref = _barf_aligned(est_world_from_cam, ref_world_from_cam, registered)
+    w = np.degrees(so3_log(np.swapaxes(ref[:, :3, :3], -1, -2) @ aligned[:, :3, :3]))
     R_mean = project_rotation(ref[:, :3, :3].mean(0))
     offsets = (ref[:, :3, 3] - ref[:, :3, 3].mean(0)) @ R_mean  # rows: offsets in the mean camera's axes
     A = np.column_stack([np.ones(len(w)), offsets[:, :2]])
