@@ -115,7 +115,8 @@ class RunProbe:
         with self._timed():
             ref = self.reference.world_from_cam
             reg = np.asarray(registered, bool)
-            modes: dict[str, float] = {}
+            modes: dict[str, float] = {}  # logged as modes/<key>
+            curve_only: dict[str, float] = {}  # in the results JSON's curve, not in the recording
             if protocol == "barf":
                 rot, trans = barf_errors(world_from_cam, ref, reg)
                 values = {"barf_rot_deg": float(rot.mean()), "barf_trans_x100": float(100 * trans.mean())}
@@ -125,17 +126,16 @@ class RunProbe:
                 modes = {"barf_common_deg": float(np.linalg.norm(split["common_deg"])),
                          "barf_toe_deg_per_unit": split["toe_deg_per_unit"],
                          "barf_remainder_deg": float(split["remainder_deg"].mean())}
-                values.update({f"barf_{axis}_deg": float(v) for axis, v in zip(("pitch", "yaw", "roll"),
-                                                                                split["common_deg"])})
+                curve_only = {f"barf_{axis}_deg": float(v) for axis, v in zip(("pitch", "yaw", "roll"),
+                                                                               split["common_deg"])}
             else:
                 m = evaluate_poses(world_from_cam, ref, reg)
                 values = {"ate_rel": m["ate_rel"], "rot_err_deg": m["rot_err_deg"]}
             curve = self._curves.setdefault(protocol, {"step": []})
             curve["step"].append(step)
-            for key, value in {**values, **modes}.items():
+            for key, value in {**values, **modes, **curve_only}.items():
                 curve.setdefault(key, []).append(None if value is None or not np.isfinite(value) else float(value))
-            for key in ("barf_rot_deg", "barf_trans_x100", "ate_rel", "rot_err_deg"):
-                value = values.get(key)
+            for key, value in values.items():
                 if value is not None and np.isfinite(value):
                     self.recorder.log_scalar(f"eval/{key}", float(value))
             # in the metrics tab, not under the comparison (eval/...): a plot each beside the method's own curves
