@@ -160,7 +160,7 @@ def test_noise_protocol_is_right_multiplied():
     assert 5.0 < rot.mean() < 25.0  # ~0.15 * sqrt(3) rad before alignment
 
 
-def _tiny_trainer(refine=True, learn_focal=False, steps=10, **options):
+def _tiny_trainer(refine=True, learn_focal=False, steps=10, seed=0, **options):
     n, h, w = 4, 12, 12
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 1, (n, h, w, 3)).astype(np.float32)
@@ -168,7 +168,7 @@ def _tiny_trainer(refine=True, learn_focal=False, steps=10, **options):
     cfg = Barf.resolve("default", {"steps": steps, "n_rays": 64, "n_samples": 8, "grid_resolutions": [4, 8],
                                    **options}).to_dict()
     fixed = np.array([True, False, False, False])
-    return NerfTrainer(cfg, images, K, orbit_poses(n), np.ones(n, bool), fixed, Space("box", 1.5), "cpu", 0,
+    return NerfTrainer(cfg, images, K, orbit_poses(n), np.ones(n, bool), fixed, Space("box", 1.5), "cpu", seed,
                        refine, learn_focal, True)
 
 
@@ -616,6 +616,21 @@ def test_pose_warmup_freezes_poses_then_releases_them():
     moved = np.abs(tr.current_poses() - before).max(axis=(1, 2))
     assert moved[0] == 0 and (moved[1:] > 0).all()  # the gauge camera never moves
 
+
+
+
+def test_a_trainer_built_twice_from_one_seed_repeats_its_numbers():
+    """The field's decoder is drawn from the seed too (make_field), not from whatever torch's global generator holds:
+    two trainers from one seed take the same steps, whatever was drawn between them; another seed differs."""
+    def poses_after_steps(seed_global: int, seed: int = 0):
+        torch.manual_seed(seed_global)  # the global generator's state must not matter
+        tr = _tiny_trainer(steps=5, seed=seed)
+        for _ in range(5):
+            tr.step()
+        return tr.current_poses()
+
+    assert np.array_equal(poses_after_steps(1), poses_after_steps(2))
+    assert not np.array_equal(poses_after_steps(1), poses_after_steps(1, seed=1))
 
 def _ndc_scene(n: int = 4, size: int = 24) -> Scene:
     """A forward-facing scene: cameras on a short line in x looking along +z at a textured plane at depth 6."""

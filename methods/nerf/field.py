@@ -160,6 +160,16 @@ class TriplaneField(torch.nn.Module):
 
 
 def make_field(kind: str, config: dict, seed: int) -> torch.nn.Module:
+    """The field `kind` with every parameter drawn from `seed`: the grids from their own generator, the decoder's
+    layers (torch.nn.Linear's init draws from torch's global generator) from the global one seeded with `seed` for
+    the construction only, then restored. That is the state NerfBase.run leaves it in (torch.manual_seed(seed) just
+    before), so runs keep their numbers; a trainer built on its own (tests, benchmarks) now repeats them too."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return _make_field(kind, config, seed)
+
+
+def _make_field(kind: str, config: dict, seed: int) -> torch.nn.Module:
     if kind == "triplane":
         return TriplaneField(tuple(config["grid_resolutions"]), int(config["grid_channels"]), int(config["width"]), seed,
                              str(config.get("triplane_combine", "product")), bool(config.get("smooth_grad", True)))
