@@ -377,6 +377,52 @@ def test_same_seed_same_numbers():
     assert np.array_equal(a.world_from_cam, b.world_from_cam)
 
 
+
+class _FixedLossTrainer:
+    """A stand-in for NerfTrainer in _pick_start: every step returns the same MSE."""
+
+    def __init__(self, mse: float, it: int = 0):
+        self.mse, self.it = mse, it
+
+    def step(self) -> float:
+        self.it += 1
+        return self.mse
+
+
+def test_pick_start_keeps_the_first_unless_another_fits_by_the_margin():
+    """starts > 1: the other starts train as many steps as the first has; the first is kept unless another's psnr
+    over the window beats it by start_margin_db (0.5 dB); among the others the best wins."""
+    from rich.progress import Progress
+
+    method = Barf.create("default", starts=3, start_margin_db=0.5)
+    first_mse = 0.01  # 20 dB
+    progress = Progress(disable=True)
+    task = progress.add_task("train", total=1)
+
+    def pick(other_db: list[float]):
+        made = iter(other_db)
+        return method._pick_start(_FixedLossTrainer(first_mse, it=40), [first_mse] * 40, 3,
+                                  lambda seed: _FixedLossTrainer(10 ** (-next(made) / 10)), progress, task)
+
+    kept, record = pick([20.3, 20.4])  # within the margin: the first start goes on
+    assert record["kept"] == 0 and record["steps"] == 40 and record["psnr"][0] == pytest.approx(20.0)
+    kept, record = pick([20.6, 21.5])  # both clear it: the better one
+    assert record["kept"] == 2 and kept.it == 40 and record["psnr"][2] == pytest.approx(21.5)
+    assert len(set(record["seeds"])) == 3 and record["seeds"][0] == method.seed
+
+
+def test_starts_keep_the_first_start_s_run_when_it_is_not_beaten():
+    """A run with starts=2 and a margin no start can reach is the run without them, step for step (the other
+    start draws from its own generators), and says what it compared."""
+    scene = tiny_scene(n=4)
+    overrides = {**REDUCED, "steps": 12, "init": "noise"}
+    single = run_on_scene(Barf.create("default", seed=3, **overrides), scene)
+    double = run_on_scene(Barf.create("default", seed=3, starts=2, start_steps=0.5, start_margin_db=99.0,
+                                      **overrides), scene)
+    assert np.array_equal(single.world_from_cam, double.world_from_cam)
+    assert double.stats["starts"]["kept"] == 0 and double.stats["starts"]["steps"] == 6
+    assert "starts" not in single.stats
+
 def test_init_from_an_earlier_stage_and_holdout():
     scene = tiny_scene()
     start = perturb_poses(scene.world_from_cam, 0.01, np.random.default_rng(2))

@@ -4,7 +4,8 @@ coarse-to-fine) and `nerf` (poses frozen). One base class; the three differ in t
 Initial poses (`init`):
   identity         every camera at the first camera: the world origin looking along +z (BARF's LLFF protocol;
                    in ndc, which space=auto picks on LLFF scenes: near = 1 is then the unit of length and far =
-                   infinity, ndc_bounds=unbounded)
+                   infinity, ndc_bounds=unbounded). Two starts by default (`starts`): some seeds fall into the
+                   depth-reversed mirror of the camera layout, and the start that fits the images better goes on
   noise            reference @ se3_exp(n), n ~ N(0, init_noise^2 I_6) (BARF's Blender protocol, see poses.py);
                    declares the reference poses
   reference        the scene's reference poses (nerf's default: known poses); declares the reference poses
@@ -42,6 +43,8 @@ from harness.core.options import Options, option
 INIT_BUILTIN = ("identity", "noise", "reference")
 # the recording gets the cameras at most this many times along step (plus the last step); see NerfBase._train
 MAX_CAMERA_LOGS = 20
+# starts > 1: the starts are compared by their mean loss over this many steps before the comparison
+START_WINDOW = 250
 
 
 # ndc works in units where near = 1; the tiny preset was tuned on fern in its dataset's units, where near is 15.3.
@@ -124,6 +127,16 @@ class NerfOptions(Options):
                                "(poses.PoseCorrections; off by default: it helps barf on fern a little, ties on "
                                "synthetic-forward and hurts NeRF--; methods/nerf/README.md, stop 25)")
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
+    starts: int | None = option(None, "train this many starts (the run's seed, then seeds drawn from it) for "
+                                "start_steps each, and go on with the first unless another fits the images "
+                                "start_margin_db better (psnr over the last 250 of those steps): from identity a "
+                                "forward-facing capture has a depth-reversed basin that some seeds fall into "
+                                "(methods/nerf/README.md, stop 28); none: auto, 2 from init=identity, else 1",
+                                minimum=1)
+    start_steps: float = option(0.2, "starts > 1: fraction of the run each start trains before they are compared",
+                                minimum=0.0, maximum=1.0)
+    start_margin_db: float = option(0.5, "starts > 1: psnr_train [dB] by which another start must beat the first",
+                                    minimum=0.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
     pose_trans_scale: float = option(0.0, "translation step against the rotation step (twist translation = this "
@@ -342,10 +355,15 @@ class NerfBase(Method):
                 # 1 in the box (cameras ~4 from the centre), where lego was tuned
                 trans_scale = opts.pose_trans_scale or (1.0 / NDC_STEP_UNITS if kind == "ndc" else 1.0)
                 config = {**resolved, "pose_trans_scale": trans_scale}
-                trainer = NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, self.seed,
-                                      self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
+
+                def make_trainer(seed: int) -> NerfTrainer:
+                    return NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, seed,
+                                       self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
+
+                trainer = make_trainer(self.seed)
             view = int(np.flatnonzero(train)[len(np.flatnonzero(train)) // 2])
-            curve = self._train(trainer, inputs, recorder, probe, train, view, norm_from_world, timer)
+            curve = self._train(trainer, inputs, recorder, probe, train, view, norm_from_world, timer, make_trainer)
+            trainer = curve.pop("trainer")
             world_from_norm = np.linalg.inv(norm_from_world)
             est = self._to_world(trainer.current_poses(), world_from_norm, s)
             stats: dict = {"space": kind, "space_reason": why, "fix_first": bool(fixed.any()),
@@ -357,6 +375,8 @@ class NerfBase(Method):
                            "pose_layout": bool(trainer.cfg["pose_layout"]),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
                            "psnr_train": curve["psnr_train"], "n_holdout": int(holdout.sum())}
+            if "starts" in curve:
+                stats["starts"] = curve["starts"]
             if near_far is not None:
                 stats.update(ndc_stats)
             if trainer.occupancy is not None:  # the share of the training samples the field evaluated
@@ -488,10 +508,13 @@ class NerfBase(Method):
         return apply_sim3_to_poses(poses_norm, np.eye(3), world_from_norm[:3, 3], 1.0 / s)
 
     # ---------------------------------------------------------------------------------------------
-    def _train(self, trainer, inputs, recorder, probe, train, view, norm_from_world, timer) -> dict:
+    def _train(self, trainer, inputs, recorder, probe, train, view, norm_from_world, timer, make_trainer) -> dict:
         """Run the training loop; log losses, cameras and renders, and hand the poses to the probe.
 
-        Returns {"iters_per_s", "psnr_train" (dB over the last log window)}."""
+        With starts > 1, at step start_steps * steps the other starts (make_trainer(seed) for seeds drawn from the
+        run's) train as many steps unlogged, and the run goes on with the one that fits best (_pick_start).
+        Returns {"iters_per_s", "psnr_train" (dB over the last log window), "trainer" (the one that finished),
+        "starts" (with starts > 1: each start's seed and psnr, and which was kept)}."""
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         from methods.nerf.trainer import psnr_from_mse
@@ -521,12 +544,23 @@ class NerfBase(Method):
         progress = Progress(TextColumn("[bold]" + self.name), BarColumn(), MofNCompleteColumn(),
                             TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
                             disable=not opts.progress, transient=True)
+        n_starts = opts.starts or (2 if opts.init == "identity" else 1)
+        n_starts = n_starts if trainer.opt_pose is not None else 1  # frozen poses: every start is the same
+        compare_at = max(1, int(opts.start_steps * steps)) if n_starts > 1 else 0
+        window: list[float] = []  # the first start's last START_WINDOW losses before compare_at
         t_start = time.perf_counter()
         with timer("train"), progress:
             task = progress.add_task("train", total=steps, info="")
             log_poses(0)
             for it in range(1, steps + 1):
                 mse = trainer.step()
+                if it <= compare_at:
+                    window = (window + [mse])[-START_WINDOW:]
+                if it == compare_at:
+                    trainer, out["starts"] = self._pick_start(trainer, window, n_starts, make_trainer, progress,
+                                                              task)
+                    recorder.set_step(it)
+                    recorder.log_text(f"{self.name}: starts {out['starts']}")
                 acc += mse
                 acc_n += 1
                 if it % opts.log_every == 0 or it == steps:
@@ -544,8 +578,36 @@ class NerfBase(Method):
                 if it % opts.render_every == 0 or it == steps:
                     recorder.set_step(it)
                     log_render(recorder, trainer, view, 1.0 / max(s, 1e-12))
+        # with starts > 1 the other starts' steps are in this time too: iterations per second of the whole run
         out["iters_per_s"] = steps / max(time.perf_counter() - t_start, 1e-9)
+        out["trainer"] = trainer
         return out
+
+    def _pick_start(self, first, window: list[float], n_starts: int, make_trainer, progress, task):
+        """(trainer to go on with, record) after the first start's trainer `first` reached this step with losses
+        `window` (its last START_WINDOW MSEs): each other start trains as many steps, unlogged, and the first is
+        kept unless one beats its psnr over the window by start_margin_db. At a fifth of the run from identity
+        (fern seeds 4-11, synthetic-forward 0-3, 7-9, 11), good starts were within 0.45 dB of each other on fern and
+        0.52 on synthetic-forward, and a depth-reversed one 1.1 dB under the worst good one on fern, 0.5-1.4 dB on
+        synthetic-forward (methods/nerf/README.md, stop 28): the margin keeps a good first start, and with it the
+        seed's own numbers, and gives way to a clearly better one."""
+        from methods.nerf.trainer import psnr_from_mse
+
+        steps_each = first.it
+        seeds = [self.seed] + [int(x) for x in np.random.SeedSequence([self.seed, 1]).generate_state(n_starts - 1)]
+        psnrs = [psnr_from_mse(float(np.mean(window)))]
+        best, best_k = first, 0
+        for k, seed in enumerate(seeds[1:], start=1):
+            other = make_trainer(seed)
+            losses = []
+            for j in range(steps_each):
+                losses.append(other.step())
+                if j % 100 == 0:
+                    progress.update(task, info=f"start {k + 1}/{n_starts}: {j}/{steps_each}")
+            psnrs.append(psnr_from_mse(float(np.mean(losses[-START_WINDOW:]))))
+            if psnrs[k] > psnrs[best_k] + (self.options.start_margin_db if best_k == 0 else 0.0):
+                best, best_k = other, k
+        return best, {"seeds": seeds, "psnr": psnrs, "kept": best_k, "steps": steps_each}
 
     def _psnr_test(self, trainer, ref_world_from_cam: np.ndarray, est: np.ndarray, train: np.ndarray,
                    holdout: np.ndarray, norm_from_world: np.ndarray, s: float) -> dict:
@@ -581,9 +643,10 @@ class NerfBase(Method):
 # thread);
 # medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
-# sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only).
+# sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only),
+# and one start (two from identity since stop 28, measured at the tiny preset; paper is BARF's protocol).
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256],
-               steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False)
+               steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False, starts=1)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
@@ -602,7 +665,7 @@ _REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256],
                      pose_prior=0.0, pose_warmup=0.1, c2f_end=0.6, pose_trans_scale=1.0)
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, n_importance=0, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
-              c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0, balanced_images=False,
+              c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0, balanced_images=False, starts=1,
               grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
 _PRESETS = {
     "default": {},
