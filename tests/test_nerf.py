@@ -391,7 +391,7 @@ class _FixedLossTrainer:
 
 def test_pick_start_keeps_the_first_unless_another_fits_by_the_margin():
     """starts > 1: the other starts train as many steps as the first has; the first is kept unless another's psnr
-    over the window beats it by start_margin_db (0.5 dB); among the others the best wins."""
+    over the window beats it by start_margin_db (0.5 dB here); among the others the best wins."""
     from rich.progress import Progress
 
     method = Barf.create("default", starts=3, start_margin_db=0.5)

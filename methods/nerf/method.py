@@ -135,7 +135,7 @@ class NerfOptions(Options):
                                 minimum=1)
     start_steps: float = option(0.2, "starts > 1: fraction of the run each start trains before they are compared",
                                 minimum=0.0, maximum=1.0)
-    start_margin_db: float = option(0.5, "starts > 1: psnr_train [dB] by which another start must beat the first",
+    start_margin_db: float = option(0.75, "starts > 1: psnr_train [dB] by which another start must beat the first",
                                     minimum=0.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
@@ -586,11 +586,12 @@ class NerfBase(Method):
     def _pick_start(self, first, window: list[float], n_starts: int, make_trainer, progress, task):
         """(trainer to go on with, record) after the first start's trainer `first` reached this step with losses
         `window` (its last START_WINDOW MSEs): each other start trains as many steps, unlogged, and the first is
-        kept unless one beats its psnr over the window by start_margin_db. At a fifth of the run from identity
-        (fern seeds 4-11, synthetic-forward 0-3, 7-9, 11), good starts were within 0.45 dB of each other on fern and
-        0.52 on synthetic-forward, and a depth-reversed one 1.1 dB under the worst good one on fern, 0.5-1.4 dB on
-        synthetic-forward (methods/nerf/README.md, stop 28): the margin keeps a good first start, and with it the
-        seed's own numbers, and gives way to a clearly better one."""
+        kept unless one beats its psnr over the window by start_margin_db. At a fifth of the run from identity, a
+        second start fitted 0.02-0.59 dB apart from a good first one when both were good (fern s0, s1, s3,
+        synthetic-forward s1) and 0.94-1.53 dB apart when one was depth-reversed (fern s2, s9, synthetic-forward s0,
+        s3, s7); the margin, 0.75 dB, sits between the two (methods/nerf/README.md, stop 28). It keeps a good first
+        start, and with it the seed's own numbers: at 0.5 dB fern s3 took its second start, which fitted 0.59 dB
+        better then and ended at 0.995 deg against the first start's 0.15."""
         from methods.nerf.trainer import psnr_from_mse
 
         steps_each = first.it
