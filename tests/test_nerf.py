@@ -377,7 +377,6 @@ def test_same_seed_same_numbers():
     assert np.array_equal(a.world_from_cam, b.world_from_cam)
 
 
-
 class _FixedLossTrainer:
     """A stand-in for NerfTrainer in _pick_start: every step returns the same MSE."""
 
@@ -422,6 +421,7 @@ def test_starts_keep_the_first_start_s_run_when_it_is_not_beaten():
     assert np.array_equal(single.world_from_cam, double.world_from_cam)
     assert double.stats["starts"]["kept"] == 0 and double.stats["starts"]["steps"] == 6
     assert "starts" not in single.stats
+
 
 def test_init_from_an_earlier_stage_and_holdout():
     scene = tiny_scene()
@@ -663,8 +663,6 @@ def test_pose_warmup_freezes_poses_then_releases_them():
     assert moved[0] == 0 and (moved[1:] > 0).all()  # the gauge camera never moves
 
 
-
-
 def test_a_trainer_built_twice_from_one_seed_repeats_its_numbers():
     """The field's decoder is drawn from the seed too (make_field), not from whatever torch's global generator holds:
     two trainers from one seed take the same steps, whatever was drawn between them; another seed differs."""
@@ -677,6 +675,7 @@ def test_a_trainer_built_twice_from_one_seed_repeats_its_numbers():
 
     assert np.array_equal(poses_after_steps(1), poses_after_steps(2))
     assert not np.array_equal(poses_after_steps(1), poses_after_steps(1, seed=1))
+
 
 def _ndc_scene(n: int = 4, size: int = 24) -> Scene:
     """A forward-facing scene: cameras on a short line in x looking along +z at a textured plane at depth 6."""

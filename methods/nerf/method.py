@@ -28,6 +28,8 @@ rendered at their aligned reference poses (`probe.evaluate("psnr_test", ...)`).
 from __future__ import annotations
 
 import time
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -512,7 +514,8 @@ class NerfBase(Method):
         """Run the training loop; log losses, cameras and renders, and hand the poses to the probe.
 
         With starts > 1, at step start_steps * steps the other starts (make_trainer(seed) for seeds drawn from the
-        run's) train as many steps unlogged, and the run goes on with the one that fits best (_pick_start).
+        run's) train as many steps unlogged, and the run goes on with the first unless another fits the images
+        start_margin_db better (_pick_start).
         Returns {"iters_per_s", "psnr_train" (dB over the last log window), "trainer" (the one that finished),
         "starts" (with starts > 1: each start's seed and psnr, and which was kept)}."""
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -547,7 +550,7 @@ class NerfBase(Method):
         n_starts = opts.starts or (2 if opts.init == "identity" else 1)
         n_starts = n_starts if trainer.opt_pose is not None else 1  # frozen poses: every start is the same
         compare_at = max(1, int(opts.start_steps * steps)) if n_starts > 1 else 0
-        window: list[float] = []  # the first start's last START_WINDOW losses before compare_at
+        window: deque[float] = deque(maxlen=START_WINDOW)  # the first start's last losses before compare_at
         t_start = time.perf_counter()
         with timer("train"), progress:
             task = progress.add_task("train", total=steps, info="")
@@ -555,7 +558,7 @@ class NerfBase(Method):
             for it in range(1, steps + 1):
                 mse = trainer.step()
                 if it <= compare_at:
-                    window = (window + [mse])[-START_WINDOW:]
+                    window.append(mse)
                 if it == compare_at:
                     trainer, out["starts"] = self._pick_start(trainer, window, n_starts, make_trainer, progress,
                                                               task)
@@ -583,7 +586,7 @@ class NerfBase(Method):
         out["trainer"] = trainer
         return out
 
-    def _pick_start(self, first, window: list[float], n_starts: int, make_trainer, progress, task):
+    def _pick_start(self, first, window: Sequence[float], n_starts: int, make_trainer, progress, task):
         """(trainer to go on with, record) after the first start's trainer `first` reached this step with losses
         `window` (its last START_WINDOW MSEs): each other start trains as many steps, unlogged, and the first is
         kept unless one beats its psnr over the window by start_margin_db. At a fifth of the run from identity, a
@@ -600,12 +603,12 @@ class NerfBase(Method):
         best, best_k = first, 0
         for k, seed in enumerate(seeds[1:], start=1):
             other = make_trainer(seed)
-            losses = []
+            losses: deque[float] = deque(maxlen=START_WINDOW)
             for j in range(steps_each):
                 losses.append(other.step())
                 if j % 100 == 0:
                     progress.update(task, info=f"start {k + 1}/{n_starts}: {j}/{steps_each}")
-            psnrs.append(psnr_from_mse(float(np.mean(losses[-START_WINDOW:]))))
+            psnrs.append(psnr_from_mse(float(np.mean(losses))))
             if psnrs[k] > psnrs[best_k] + (self.options.start_margin_db if best_k == 0 else 0.0):
                 best, best_k = other, k
         return best, {"seeds": seeds, "psnr": psnrs, "kept": best_k, "steps": steps_each}
