@@ -416,9 +416,19 @@ def test_starts_keep_the_first_start_s_run_when_it_is_not_beaten():
     scene = tiny_scene(n=4)
     overrides = {**REDUCED, "steps": 12, "init": "noise"}
     single = run_on_scene(Barf.create("default", seed=3, **overrides), scene)
+    texts: list[str] = []
+
+    class TextRecorder(NullRecorder):
+        def log_text(self, message: str, level: str = "INFO") -> None:
+            texts.append(message)
+
     double = run_on_scene(Barf.create("default", seed=3, starts=2, start_steps=0.5, start_margin_db=99.0,
-                                      **overrides), scene)
+                                      **overrides), scene, recorder=TextRecorder("barf"))
     assert np.array_equal(single.world_from_cam, double.world_from_cam)
+    assert [t for t in texts if "start" in t] == [
+        f"barf: the first start goes on at step 6; psnr_train over the last 6 steps: start 1 "
+        f"{double.stats['starts']['psnr'][0]:.2f} dB (seed 3), start 2 {double.stats['starts']['psnr'][1]:.2f} dB "
+        f"(seed {double.stats['starts']['seeds'][1]})"]
     assert double.stats["starts"]["kept"] == 0 and double.stats["starts"]["steps"] == 6
     assert "starts" not in single.stats
 

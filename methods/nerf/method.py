@@ -563,7 +563,7 @@ class NerfBase(Method):
                     trainer, out["starts"] = self._pick_start(trainer, window, n_starts, make_trainer, progress,
                                                               task)
                     recorder.set_step(it)
-                    recorder.log_text(f"{self.name}: starts {out['starts']}")
+                    recorder.log_text(_starts_message(self.name, out["starts"]))
                 acc += mse
                 acc_n += 1
                 if it % opts.log_every == 0 or it == steps:
@@ -640,6 +640,18 @@ class NerfBase(Method):
             psnrs.append(psnr_from_mse(float(np.mean((rgb - target) ** 2))))
         return {"psnr": float(np.mean(psnrs)), "n_views": len(idx), "views": [int(i) for i in idx],
                 "psnr_per_view": psnrs}
+
+
+
+def _starts_message(name: str, record: dict) -> str:
+    """One log line for the recording's log view: which start goes on, most important first (the view cuts long
+    lines), then each start's psnr over its last steps and its seed. record: _pick_start's."""
+    kept = record["kept"]
+    fits = ", ".join(f"start {k + 1} {p:.2f} dB (seed {seed})" for k, (p, seed) in enumerate(zip(record["psnr"],
+                                                                                             record["seeds"])))
+    verdict = "the first start goes on" if kept == 0 else f"start {kept + 1} replaces the first"
+    window = min(START_WINDOW, record["steps"])
+    return f"{name}: {verdict} at step {record['steps']}; psnr_train over the last {window} steps: {fits}"
 
 
 # tiny (the defaults): sized for ~15 minutes on a 2-core CPU (steps, rays, samples and image size per space as in
