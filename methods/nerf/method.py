@@ -135,6 +135,12 @@ class NerfOptions(Options):
                                 "forward-facing capture has a depth-reversed basin that some seeds fall into "
                                 "(methods/nerf/README.md, stop 28); none: auto, 2 from init=identity, else 1",
                                 minimum=1)
+    mirror_start: bool | None = option(None, "one more start, trained as long as the others: the depth mirror "
+                                       "(poses.depth_mirror) of the best start's poses at start_steps, with a new "
+                                       "field; it goes on instead only if it fits the images start_margin_db "
+                                       "better. The depth-reversed basin is that mirror, so a reversed start's "
+                                       "mirror lands in the right one (methods/nerf/README.md, stop 29); none: "
+                                       "auto, on from init=identity in ndc (a forward-facing rig)")
     start_steps: float = option(0.2, "starts > 1: fraction of the run each start trains before they are compared",
                                 minimum=0.0, maximum=1.0)
     start_margin_db: float = option(0.75, "starts > 1: psnr_train [dB] by which another start must beat the first",
@@ -358,9 +364,12 @@ class NerfBase(Method):
                 trans_scale = opts.pose_trans_scale or (1.0 / NDC_STEP_UNITS if kind == "ndc" else 1.0)
                 config = {**resolved, "pose_trans_scale": trans_scale}
 
-                def make_trainer(seed: int) -> NerfTrainer:
-                    return NerfTrainer(config, images, K, init_norm, train, fixed, space, self.device, seed,
-                                       self.refine_poses, self.learn_focal, self.coarse_to_fine, pivot)
+                def make_trainer(seed: int, world_from_cam: np.ndarray | None = None) -> NerfTrainer:
+                    """A trainer from the run's initial poses, or from `world_from_cam` (N, 4, 4) in the
+                    normalised frame (a mirrored start)."""
+                    return NerfTrainer(config, images, K, init_norm if world_from_cam is None else world_from_cam,
+                                       train, fixed, space, self.device, seed, self.refine_poses, self.learn_focal,
+                                       self.coarse_to_fine, pivot)
 
                 trainer = make_trainer(self.seed)
             view = int(np.flatnonzero(train)[len(np.flatnonzero(train)) // 2])
@@ -548,8 +557,11 @@ class NerfBase(Method):
                             TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
                             disable=not opts.progress, transient=True)
         n_starts = opts.starts or (2 if opts.init == "identity" else 1)
-        n_starts = n_starts if trainer.opt_pose is not None else 1  # frozen poses: every start is the same
-        compare_at = max(1, int(opts.start_steps * steps)) if n_starts > 1 else 0
+        mirror = opts.mirror_start if opts.mirror_start is not None else (
+            opts.init == "identity" and trainer.space.kind == "ndc")
+        if trainer.opt_pose is None:  # frozen poses: every start is the same, and there is nothing to mirror
+            n_starts, mirror = 1, False
+        compare_at = max(1, int(opts.start_steps * steps)) if n_starts > 1 or mirror else 0
         window: deque[float] = deque(maxlen=START_WINDOW)  # the first start's last losses before compare_at
         t_start = time.perf_counter()
         with timer("train"), progress:
@@ -560,8 +572,8 @@ class NerfBase(Method):
                 if it <= compare_at:
                     window.append(mse)
                 if it == compare_at:
-                    trainer, out["starts"] = self._pick_start(trainer, window, n_starts, make_trainer, progress,
-                                                              task)
+                    trainer, out["starts"] = self._pick_start(trainer, window, n_starts, mirror, view,
+                                                              make_trainer, progress, task)
                     recorder.set_step(it)
                     recorder.log_text(_starts_message(self.name, out["starts"]))
                 acc += mse
@@ -586,32 +598,64 @@ class NerfBase(Method):
         out["trainer"] = trainer
         return out
 
-    def _pick_start(self, first, window: Sequence[float], n_starts: int, make_trainer, progress, task):
+    def _pick_start(self, first, window: Sequence[float], n_starts: int, mirror: bool, view: int, make_trainer,
+                    progress, task):
         """(trainer to go on with, record) after the first start's trainer `first` reached this step with losses
-        `window` (its last START_WINDOW MSEs): each other start trains as many steps, unlogged, and the first is
-        kept unless one beats its psnr over the window by start_margin_db. At a fifth of the run from identity, a
-        second start fitted 0.02-0.59 dB apart from a good first one when both were good (fern s0, s1, s3,
-        synthetic-forward s1) and 0.94-1.53 dB apart when one was depth-reversed (fern s2, s9, synthetic-forward s0,
-        s3, s7); the margin, 0.75 dB, sits between the two (methods/nerf/README.md, stop 28). It keeps a good first
-        start, and with it the seed's own numbers: at 0.5 dB fern s3 took its second start, which fitted 0.59 dB
-        better then and ended at 0.995 deg against the first start's 0.15."""
+        `window` (its last START_WINDOW MSEs). Each other start trains as many steps, unlogged; the first is kept
+        unless one beats its psnr over the window by start_margin_db (among the others the best wins). With
+        `mirror`, the best so far is then challenged by its depth mirror (poses.depth_mirror about the median
+        inverse depth it renders at image `view`, a new field from a seed of its own), which must beat it by the
+        margin too: the mirror starts from poses already laid out, and a margin keeps that head start from
+        passing a reversed layout off as the better fit.
+
+        Why the margin is 0.75 dB: at a fifth of the run from identity, a second start fitted 0.02-0.59 dB apart
+        from a good first one when both were good (fern s0, s1, s3, synthetic-forward s1) and 0.94-1.53 dB apart
+        when one was depth-reversed (fern s2, s9, synthetic-forward s0, s3, s7); a good start's mirror fitted
+        0.73-1.04 dB worse, a reversed start's 0.99-1.73 dB better (methods/nerf/README.md, stops 28, 29). It
+        keeps a good first start, and with it the seed's own numbers: at 0.5 dB fern s3 took its second start,
+        which fitted 0.59 dB better then and ended at 0.995 deg against the first start's 0.15.
+        record: {"seeds", "psnr" (dB, one per start, the mirror last), "kept" (index), "steps", and with a
+        mirror "mirror_of" (the index it mirrors) and "disparity" (its pivot, 1 / normalised depth)}."""
+        from methods.nerf.poses import depth_mirror
         from methods.nerf.trainer import psnr_from_mse
 
         steps_each = first.it
+        margin = self.options.start_margin_db
+        n_total = n_starts + int(mirror)
         seeds = [self.seed] + [int(x) for x in np.random.SeedSequence([self.seed, 1]).generate_state(n_starts - 1)]
         psnrs = [psnr_from_mse(float(np.mean(window)))]
         best, best_k = first, 0
-        for k, seed in enumerate(seeds[1:], start=1):
-            other = make_trainer(seed)
+        record: dict = {"seeds": seeds, "psnr": psnrs, "steps": steps_each}
+
+        def train(other, k: int) -> float:
             losses: deque[float] = deque(maxlen=START_WINDOW)
             for j in range(steps_each):
                 losses.append(other.step())
                 if j % 100 == 0:
-                    progress.update(task, info=f"start {k + 1}/{n_starts}: {j}/{steps_each}")
-            psnrs.append(psnr_from_mse(float(np.mean(losses))))
-            if psnrs[k] > psnrs[best_k] + (self.options.start_margin_db if best_k == 0 else 0.0):
+                    progress.update(task, info=f"start {k + 1}/{n_total}: {j}/{steps_each}")
+            return psnr_from_mse(float(np.mean(losses)))
+
+        for k, seed in enumerate(seeds[1:], start=1):
+            other = make_trainer(seed)
+            psnrs.append(train(other, k))
+            if psnrs[k] > psnrs[best_k] + (margin if best_k == 0 else 0.0):
                 best, best_k = other, k
-        return best, {"seeds": seeds, "psnr": psnrs, "kept": best_k, "steps": steps_each}
+        if mirror:
+            with torch.no_grad():
+                depth = best.render_image(view)[1]
+            # the pivot: the median inverse depth of the view (a background at infinity counts as 0), kept off 0
+            # so that the pivot stays at a finite depth
+            disparity = max(float(np.median(1.0 / np.maximum(depth, 1e-9))), 1e-3)
+            seed = int(np.random.SeedSequence([self.seed, 2]).generate_state(1)[0])
+            other = make_trainer(seed, depth_mirror(best.current_poses(), disparity))
+            k = len(seeds)
+            seeds.append(seed)
+            psnrs.append(train(other, k))
+            record.update(mirror_of=best_k, disparity=disparity)
+            if psnrs[k] > psnrs[best_k] + margin:
+                best, best_k = other, k
+        record["kept"] = best_k
+        return best, record
 
     def _psnr_test(self, trainer, ref_world_from_cam: np.ndarray, est: np.ndarray, train: np.ndarray,
                    holdout: np.ndarray, norm_from_world: np.ndarray, s: float) -> dict:
@@ -647,9 +691,14 @@ def _starts_message(name: str, record: dict) -> str:
     """One log line for the recording's log view: which start goes on, most important first (the view cuts long
     lines), then each start's psnr over its last steps and its seed. record: _pick_start's."""
     kept = record["kept"]
-    fits = ", ".join(f"start {k + 1} {p:.2f} dB (seed {seed})" for k, (p, seed) in enumerate(zip(record["psnr"],
-                                                                                             record["seeds"])))
-    verdict = "the first start goes on" if kept == 0 else f"start {kept + 1} replaces the first"
+    mirror_k = len(record["seeds"]) - 1 if "mirror_of" in record else None
+
+    def what(k: int) -> str:
+        return f"start {k + 1}" + (f" (start {record['mirror_of'] + 1} mirrored)" if k == mirror_k else "")
+
+    fits = ", ".join(f"{what(k)} {p:.2f} dB (seed {seed})" for k, (p, seed) in enumerate(zip(record["psnr"],
+                                                                                         record["seeds"])))
+    verdict = "the first start goes on" if kept == 0 else f"{what(kept)} replaces the first"
     window = min(START_WINDOW, record["steps"])
     return f"{name}: {verdict} at step {record['steps']}; psnr_train over the last {window} steps: {fits}"
 
@@ -660,9 +709,11 @@ def _starts_message(name: str, record: dict) -> str:
 # medium: 100 px, more samples and steps; paper: BARF's own scale (MLP field, 400 px, 200k steps, GPU). Presets are
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
 # sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only),
-# and one start (two from identity since stop 28, measured at the tiny preset; paper is BARF's protocol).
+# and one start without a mirror (from identity two and a mirror since stops 28-29, measured at the tiny preset;
+# paper is BARF's protocol).
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256],
-               steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False, starts=1)
+               steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False, starts=1,
+               mirror_start=False)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
@@ -682,7 +733,7 @@ _REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256],
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, n_importance=0, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
               c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0, balanced_images=False, starts=1,
-              grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
+              mirror_start=False, grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
 _PRESETS = {
     "default": {},
     "tiny": {},

@@ -1,4 +1,5 @@
-"""Learned se(3) pose corrections in torch, and the initial-pose protocols (noise, identity).
+"""Learned se(3) pose corrections in torch, the initial-pose protocols (noise, identity), and the depth mirror of a
+forward-facing rig (a second start from identity).
 
 Convention: poses are `world_from_cam` (..., 4, 4), OpenCV camera axes. A correction xi = [rho, omega]
 (6,) (same order as harness.core.geometry.se3_exp) acts in the camera frame (right-multiplied):
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from harness.core.geometry import se3_exp as se3_exp_np
+from harness.core.geometry import so3_exp
 
 
 def hat_torch(v: torch.Tensor) -> torch.Tensor:
@@ -131,3 +133,40 @@ def perturb_poses(world_from_cam: np.ndarray, sigma: float, rng: np.random.Gener
     """BARF's Blender protocol: world_from_cam @ se3_exp(n), n ~ N(0, sigma^2 I_6) per image. (N,4,4) -> (N,4,4)."""
     noise = rng.standard_normal((len(world_from_cam), 6)) * sigma
     return np.asarray(world_from_cam, np.float64) @ se3_exp_np(noise)
+
+
+def depth_mirror(world_from_cam: np.ndarray, disparity: float) -> np.ndarray:
+    """The depth-reversed twin of a forward-facing rig: (N, 4, 4) world_from_cam -> (N, 4, 4).
+
+    With small baselines the images cannot tell a rig and scene from their mirror: a camera at offset o across the
+    view sees a point at inverse depth rho and angle a from the rig's axis at a - o rho - theta (theta: the camera's
+    turn); negating every offset and mirroring the inverse depths about m, rho' = 2 m - rho, changes o rho only by
+    2 o m, which turning each camera by 2 o m takes up. Only the perspective terms of second order differ, so a
+    pose refinement from identity can fall into either (methods/nerf/README.md, stop 28).
+
+    Built here from the rig alone: each centre's offset across the mean optical axis (its component along the
+    axis kept) is negated, and each camera turns by the rotation that takes its ray to the pivot, the point at
+    inverse depth `disparity` on the mean axis from the mean centre, onto the mirrored centre's ray, so that the
+    pivot (which the mirror maps to itself) stays at the same pixel. Applying it twice gives the rig back.
+    """
+    poses = np.asarray(world_from_cam, np.float64)
+    centres = poses[:, :3, 3]
+    mean_centre = centres.mean(0)
+    axis = poses[:, :3, 2].mean(0)  # OpenCV: the optical axis is the camera's +z
+    axis /= np.linalg.norm(axis)
+    offsets = centres - mean_centre
+    across = offsets - np.outer(offsets @ axis, axis)
+    mirrored = centres - 2.0 * across
+    pivot = mean_centre + axis / disparity
+    a = pivot - centres
+    b = pivot - mirrored
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    cross = np.cross(a, b)
+    sin = np.linalg.norm(cross, axis=1, keepdims=True)
+    angle = np.arctan2(sin, np.einsum("ni,ni->n", a, b)[:, None])
+    turn = so3_exp(np.where(sin > 1e-12, cross / np.maximum(sin, 1e-12) * angle, 0.0))
+    out = poses.copy()
+    out[:, :3, :3] = turn @ poses[:, :3, :3]
+    out[:, :3, 3] = mirrored
+    return out
