@@ -15,7 +15,7 @@ from harness.core.recorder import NullRecorder
 from harness.core.scene import InitialEstimate, Provenance, Scene
 from methods.nerf.encoding import c2f_alpha, c2f_weights, positional_encoding
 from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
-from methods.nerf.poses import PoseCorrections, perturb_poses, se3_exp
+from methods.nerf.poses import PoseCorrections, depth_mirror, perturb_poses, se3_exp
 from methods.nerf.rays import (camera_directions, importance_s, intersect_box, ndc_from_points, pixel_grid, rays_world,
                                stratified_s, t_from_s)
 from methods.nerf.render import composite, sample_deltas
@@ -158,6 +158,55 @@ def test_noise_protocol_is_right_multiplied():
     assert np.allclose(local[:, 3], [0, 0, 0, 1])
     rot, _ = barf_errors(noisy, poses)
     assert 5.0 < rot.mean() < 25.0  # ~0.15 * sqrt(3) rad before alignment
+
+
+def _forward_rig(n: int = 8, seed: int = 0) -> np.ndarray:
+    """(n, 4, 4) a forward-facing rig: centres within 0.05 across the +z view (0.01 along it), turns of ~1 deg."""
+    rng = np.random.default_rng(seed)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :2, 3] = rng.uniform(-0.05, 0.05, (n, 2))
+    poses[:, 2, 3] = rng.uniform(-0.01, 0.01, n)
+    poses[:, :3, :3] = se3_exp_np(np.c_[np.zeros((n, 3)), rng.normal(0, 0.02, (n, 3))])[:, :3, :3]
+    return poses
+
+
+def test_depth_mirror_sees_the_mirrored_scene_as_the_rig_sees_the_scene():
+    """The depth mirror negates each centre's offset across the view and turns each camera so that the scene with
+    its inverse depths mirrored about the pivot's, rho' = 2 m - rho, projects where the scene did: up to second
+    order, a small fraction of the parallax between the views. Without the turns the mirrored rig would be off by
+    more than the parallax; mirrored twice, the rig comes back."""
+    poses = _forward_rig()
+    m = 0.3  # the pivot's inverse depth
+    mirrored = depth_mirror(poses, m)
+    centres, mirrored_centres = poses[:, :3, 3], mirrored[:, :3, 3]
+    across = centres[:, :2] - centres[:, :2].mean(0)
+    assert np.allclose(mirrored_centres[:, :2] - centres[:, :2].mean(0), -across, atol=1e-3)  # axis ~ +z
+    assert np.allclose(depth_mirror(mirrored, m), poses, atol=1e-5)
+    K = intrinsics_matrix(200.0, 200.0, 100.0, 75.0)
+    rng = np.random.default_rng(1)
+    rho = rng.uniform(0.1, 0.5, 200)  # depths 2-10 in front of the rig; mirrored: 0.1-0.5 as well
+    bearing = np.c_[rng.uniform(-0.25, 0.25, (200, 2)), np.ones(200)]
+    mean_centre = centres.mean(0)
+    scene = mean_centre + bearing / rho[:, None]
+    scene_mirrored = mean_centre + bearing / (2 * m - rho)[:, None]
+    residual, parallax, unturned = [], [], []
+    ref_uv = project(K, invert_pose(poses[0]), scene)[0]
+    flat = mirrored.copy()
+    flat[:, :3, :3] = poses[:, :3, :3]
+    for i in range(len(poses)):
+        uv = project(K, invert_pose(poses[i]), scene)[0]
+        residual.append(np.abs(project(K, invert_pose(mirrored[i]), scene_mirrored)[0] - uv).max())
+        unturned.append(np.abs(project(K, invert_pose(flat[i]), scene_mirrored)[0] - uv).max())
+        shift = uv - ref_uv
+        parallax.append(np.abs(shift - shift.mean(0)).max())  # what a common image shift cannot explain
+    assert max(parallax) > 2.0  # px: the views do differ
+    assert max(residual) < 0.25 * max(parallax)
+    assert min(unturned[1:]) > max(residual) and max(unturned) > max(parallax)
+    # the pivot, which the mirror maps to itself, stays at its pixel in every view
+    pivot = mean_centre + poses[:, :3, 2].mean(0) / np.linalg.norm(poses[:, :3, 2].mean(0)) / m
+    for before, after in zip(poses, mirrored):
+        assert np.allclose(project(K, invert_pose(before), pivot[None])[0],
+                           project(K, invert_pose(after), pivot[None])[0], atol=1e-6)
 
 
 def _tiny_trainer(refine=True, learn_focal=False, steps=10, seed=0, **options):
@@ -378,14 +427,21 @@ def test_same_seed_same_numbers():
 
 
 class _FixedLossTrainer:
-    """A stand-in for NerfTrainer in _pick_start: every step returns the same MSE."""
+    """A stand-in for NerfTrainer in _pick_start: every step returns the same MSE; its poses are `poses` and every
+    pixel of its renders is at depth `depth`."""
 
-    def __init__(self, mse: float, it: int = 0):
-        self.mse, self.it = mse, it
+    def __init__(self, mse: float, it: int = 0, poses: np.ndarray | None = None, depth: float = 2.0):
+        self.mse, self.it, self.poses, self.depth = mse, it, poses, depth
 
     def step(self) -> float:
         self.it += 1
         return self.mse
+
+    def current_poses(self) -> np.ndarray:
+        return self.poses
+
+    def render_image(self, i: int):
+        return np.zeros((3, 4, 3)), np.full((3, 4), self.depth)
 
 
 def test_pick_start_keeps_the_first_unless_another_fits_by_the_margin():
@@ -400,7 +456,7 @@ def test_pick_start_keeps_the_first_unless_another_fits_by_the_margin():
 
     def pick(other_db: list[float]):
         made = iter(other_db)
-        return method._pick_start(_FixedLossTrainer(first_mse, it=40), [first_mse] * 40, 3,
+        return method._pick_start(_FixedLossTrainer(first_mse, it=40), [first_mse] * 40, 3, False, 0,
                                   lambda seed: _FixedLossTrainer(10 ** (-next(made) / 10)), progress, task)
 
     kept, record = pick([20.3, 20.4])  # within the margin: the first start goes on
@@ -408,6 +464,42 @@ def test_pick_start_keeps_the_first_unless_another_fits_by_the_margin():
     kept, record = pick([20.6, 21.5])  # both clear it: the better one
     assert record["kept"] == 2 and kept.it == 40 and record["psnr"][2] == pytest.approx(21.5)
     assert len(set(record["seeds"])) == 3 and record["seeds"][0] == method.seed
+
+
+def test_the_mirror_start_challenges_the_best_start_by_the_margin():
+    """With a mirror, the best start so far is challenged last by its depth mirror (about the inverse depth it
+    renders), which goes on only if it beats that start by start_margin_db (0.5 dB here), whichever start that
+    is."""
+    from rich.progress import Progress
+
+    method = Barf.create("default", starts=2, start_margin_db=0.5)
+    progress = Progress(disable=True)
+    task = progress.add_task("train", total=1)
+    rig = _forward_rig(4)
+
+    def pick(second_db: float, mirror_db: float):
+        made: list[tuple[int, np.ndarray | None]] = []
+
+        def make_trainer(seed, world_from_cam=None):
+            made.append((seed, world_from_cam))
+            db = second_db if world_from_cam is None else mirror_db
+            return _FixedLossTrainer(10 ** (-db / 10), poses=_forward_rig(4, seed=len(made)), depth=4.0)
+
+        kept, record = method._pick_start(_FixedLossTrainer(0.01, it=40, poses=rig, depth=2.0), [0.01] * 40, 2,
+                                          True, 1, make_trainer, progress, task)
+        return kept, record, made
+
+    kept, record, made = pick(20.2, 20.4)  # neither beats the first (20 dB) by the margin
+    assert record["kept"] == 0 and record["mirror_of"] == 0 and record["disparity"] == pytest.approx(0.5)
+    assert np.allclose(made[1][1], depth_mirror(rig, 0.5))  # the first start's poses, mirrored about 1 / 2
+    assert len(set(record["seeds"])) == 3 and record["psnr"][2] == pytest.approx(20.4)
+    kept, record, made = pick(20.2, 20.6)
+    assert record["kept"] == 2 and kept.it == 40
+    kept, record, made = pick(21.0, 21.4)  # the second start wins; its mirror must beat it by the margin too
+    assert record["kept"] == 1 and record["mirror_of"] == 1 and record["disparity"] == pytest.approx(0.25)
+    assert np.allclose(made[1][1], depth_mirror(_forward_rig(4, seed=1), 0.25))
+    kept, record, made = pick(21.0, 21.6)
+    assert record["kept"] == 2
 
 
 def test_starts_keep_the_first_start_s_run_when_it_is_not_beaten():
@@ -422,13 +514,14 @@ def test_starts_keep_the_first_start_s_run_when_it_is_not_beaten():
         def log_text(self, message: str, level: str = "INFO") -> None:
             texts.append(message)
 
-    double = run_on_scene(Barf.create("default", seed=3, starts=2, start_steps=0.5, start_margin_db=99.0,
-                                      **overrides), scene, recorder=TextRecorder("barf"))
+    double = run_on_scene(Barf.create("default", seed=3, starts=2, mirror_start=True, start_steps=0.5,
+                                      start_margin_db=99.0, **overrides), scene, recorder=TextRecorder("barf"))
     assert np.array_equal(single.world_from_cam, double.world_from_cam)
+    psnr, seeds = double.stats["starts"]["psnr"], double.stats["starts"]["seeds"]
     assert [t for t in texts if "start" in t] == [
-        f"barf: the first start goes on at step 6; psnr_train over the last 6 steps: start 1 "
-        f"{double.stats['starts']['psnr'][0]:.2f} dB (seed 3), start 2 {double.stats['starts']['psnr'][1]:.2f} dB "
-        f"(seed {double.stats['starts']['seeds'][1]})"]
+        f"barf: the first start goes on at step 6; psnr_train over the last 6 steps: start 1 {psnr[0]:.2f} dB "
+        f"(seed 3), start 2 {psnr[1]:.2f} dB (seed {seeds[1]}), start 3 (start 1 mirrored) {psnr[2]:.2f} dB "
+        f"(seed {seeds[2]})"]
     assert double.stats["starts"]["kept"] == 0 and double.stats["starts"]["steps"] == 6
     assert "starts" not in single.stats
 
