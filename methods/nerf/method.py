@@ -143,7 +143,8 @@ class NerfOptions(Options):
                                        "auto, on from init=identity in ndc (a forward-facing rig)")
     start_steps: float = option(0.2, "starts > 1: fraction of the run each start trains before they are compared",
                                 minimum=0.0, maximum=1.0)
-    start_margin_db: float = option(0.75, "starts > 1: psnr_train [dB] by which another start must beat the first",
+    start_margin_db: float = option(0.25, "starts > 1 or mirror_start: psnr_train [dB] by which another start must "
+                                    "beat the first, and the mirror the best (a tie band; _pick_start says why)",
                                     minimum=0.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
@@ -608,12 +609,16 @@ class NerfBase(Method):
         margin too: the mirror starts from poses already laid out, and a margin keeps that head start from
         passing a reversed layout off as the better fit.
 
-        Why the margin is 0.75 dB: at a fifth of the run from identity, a second start fitted 0.02-0.59 dB apart
-        from a good first one when both were good (fern s0, s1, s3, synthetic-forward s1) and 0.94-1.53 dB apart
-        when one was depth-reversed (fern s2, s9, synthetic-forward s0, s3, s7); a good start's mirror fitted
-        0.73-1.04 dB worse, a reversed start's 0.99-1.73 dB better (methods/nerf/README.md, stops 28, 29). It
-        keeps a good first start, and with it the seed's own numbers: at 0.5 dB fern s3 took its second start,
-        which fitted 0.59 dB better then and ended at 0.995 deg against the first start's 0.15.
+        Why the margin is 0.25 dB (methods/nerf/README.md, stops 28, 29): at a fifth of the run from identity a
+        lost start (scored, or counted lost by its fit alone) fitted 0.62-1.53 dB worse than another start (fern
+        s2, s9, s14, s15, s18, synthetic-forward s0, s3, s7, s12, s14-s16, s19), two good starts 0.02-0.59 dB
+        apart, a good start's mirror 0.43-1.19 dB worse (twelve starts) and a reversed start's 0.99-1.73 dB better
+        (synthetic-forward s7, s8, s16). Fit this early does not say which of two good starts ends better (fern
+        s3: the first 0.15 deg, its second, 0.59 dB better then, 0.995), so a swap between good starts costs
+        little, and a lost start kept costs the run: fern s18 kept its first at 0.75 dB (the second fitted 0.62 dB
+        better) and ended at 28 deg. The margin is a tie band that keeps the seed's own start (and numbers) when
+        starts fit alike, small against the gaps of the lost starts; for the mirror it also covers the head start
+        of poses already laid out.
         record: {"seeds", "psnr" (dB, one per start, the mirror last), "kept" (index), "steps", and with a
         mirror "mirror_of" (the index it mirrors) and "disparity" (its pivot, 1 / normalised depth)}."""
         from methods.nerf.poses import depth_mirror
