@@ -4,8 +4,10 @@ coarse-to-fine) and `nerf` (poses frozen). One base class; the three differ in t
 Initial poses (`init`):
   identity         every camera at the first camera: the world origin looking along +z (BARF's LLFF protocol;
                    in ndc, which space=auto picks on LLFF scenes: near = 1 is then the unit of length and far =
-                   infinity, ndc_bounds=unbounded). Two starts by default (`starts`): some seeds fall into the
-                   depth-reversed mirror of the camera layout, and the start that fits the images better goes on
+                   infinity, ndc_bounds=unbounded). Three starts by default (`starts`, `mirror_start`): two
+                   seeds and the depth mirror of the better, since some seeds fall into the depth-reversed
+                   mirror of the camera layout or another lost basin; the start that fits the images better goes
+                   on
   noise            reference @ se3_exp(n), n ~ N(0, init_noise^2 I_6) (BARF's Blender protocol, see poses.py);
                    declares the reference poses
   reference        the scene's reference poses (nerf's default: known poses); declares the reference poses
@@ -45,7 +47,8 @@ from harness.core.options import Options, option
 INIT_BUILTIN = ("identity", "noise", "reference")
 # the recording gets the cameras at most this many times along step (plus the last step); see NerfBase._train
 MAX_CAMERA_LOGS = 20
-# starts > 1: the starts are compared by their mean loss over this many steps before the comparison
+# starts > 1 or mirror_start: the starts are compared by their mean loss over this many steps before the
+# comparison
 START_WINDOW = 250
 
 
@@ -141,11 +144,11 @@ class NerfOptions(Options):
                                        "better. The depth-reversed basin is that mirror, so a reversed start's "
                                        "mirror lands in the right one (methods/nerf/README.md, stop 29); none: "
                                        "auto, on from init=identity in ndc (a forward-facing rig)")
-    start_steps: float = option(0.2, "starts > 1: fraction of the run each start trains before they are compared",
-                                minimum=0.0, maximum=1.0)
+    start_steps: float = option(0.2, "starts > 1 or mirror_start: fraction of the run each start trains before they "
+                                "are compared", minimum=0.0, maximum=1.0)
     start_margin_db: float = option(0.25, "starts > 1 or mirror_start: psnr_train [dB] by which another start must "
-                                    "beat the first, and the mirror the best (a tie band; _pick_start says why)",
-                                    minimum=0.0)
+                                    "beat the first, and the mirror the best (a tie band; why 0.25: "
+                                    "methods/nerf/README.md, stop 29)", minimum=0.0)
     pose_prior: float = option(0.0, "weight of |twist|^2 (rad^2 + scene units^2, mean over cameras) added to the "
                                "MSE: holds poses near the init", minimum=0.0)
     pose_trans_scale: float = option(0.0, "translation step against the rotation step (twist translation = this "
@@ -523,11 +526,12 @@ class NerfBase(Method):
     def _train(self, trainer, inputs, recorder, probe, train, view, norm_from_world, timer, make_trainer) -> dict:
         """Run the training loop; log losses, cameras and renders, and hand the poses to the probe.
 
-        With starts > 1, at step start_steps * steps the other starts (make_trainer(seed) for seeds drawn from the
-        run's) train as many steps unlogged, and the run goes on with the first unless another fits the images
-        start_margin_db better (_pick_start).
+        With starts > 1 or a mirror start, at step start_steps * steps the other starts (make_trainer(seed) for
+        seeds drawn from the run's, then make_trainer(seed, poses) for the best one's depth mirror) train as many
+        steps unlogged, and the run goes on with the first unless another fits the images start_margin_db better
+        (_pick_start).
         Returns {"iters_per_s", "psnr_train" (dB over the last log window), "trainer" (the one that finished),
-        "starts" (with starts > 1: each start's seed and psnr, and which was kept)}."""
+        "starts" (when starts were compared: each start's seed and psnr, and which was kept)}."""
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         from methods.nerf.trainer import psnr_from_mse
@@ -632,7 +636,7 @@ class NerfBase(Method):
         best, best_k = first, 0
         record: dict = {"seeds": seeds, "psnr": psnrs, "steps": steps_each}
 
-        def train(other, k: int) -> float:
+        def fit_start(other, k: int) -> float:
             losses: deque[float] = deque(maxlen=START_WINDOW)
             for j in range(steps_each):
                 losses.append(other.step())
@@ -642,7 +646,7 @@ class NerfBase(Method):
 
         for k, seed in enumerate(seeds[1:], start=1):
             other = make_trainer(seed)
-            psnrs.append(train(other, k))
+            psnrs.append(fit_start(other, k))
             if psnrs[k] > psnrs[best_k] + (margin if best_k == 0 else 0.0):
                 best, best_k = other, k
         if mirror:
@@ -655,7 +659,7 @@ class NerfBase(Method):
             other = make_trainer(seed, depth_mirror(best.current_poses(), disparity))
             k = len(seeds)
             seeds.append(seed)
-            psnrs.append(train(other, k))
+            psnrs.append(fit_start(other, k))
             record.update(mirror_of=best_k, disparity=disparity)
             if psnrs[k] > psnrs[best_k] + margin:
                 best, best_k = other, k
@@ -689,7 +693,6 @@ class NerfBase(Method):
             psnrs.append(psnr_from_mse(float(np.mean((rgb - target) ** 2))))
         return {"psnr": float(np.mean(psnrs)), "n_views": len(idx), "views": [int(i) for i in idx],
                 "psnr_per_view": psnrs}
-
 
 
 def _starts_message(name: str, record: dict) -> str:
@@ -738,7 +741,8 @@ _REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256],
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, n_importance=0, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
               c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0, balanced_images=False, starts=1,
-              mirror_start=False, grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
+              mirror_start=False,
+              grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
 _PRESETS = {
     "default": {},
     "tiny": {},

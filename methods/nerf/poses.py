@@ -147,7 +147,8 @@ def depth_mirror(world_from_cam: np.ndarray, disparity: float) -> np.ndarray:
     Built here from the rig alone: each centre's offset across the mean optical axis (its component along the
     axis kept) is negated, and each camera turns by the rotation that takes its ray to the pivot, the point at
     inverse depth `disparity` on the mean axis from the mean centre, onto the mirrored centre's ray, so that the
-    pivot (which the mirror maps to itself) stays at the same pixel. Applying it twice gives the rig back.
+    pivot (which the mirror maps to itself) stays at the same pixel. Applying it twice gives the rig back, up to
+    the small turn of the mean axis between the two (~1e-6 on a rig of 0.05 offsets and 1 deg turns).
     """
     poses = np.asarray(world_from_cam, np.float64)
     centres = poses[:, :3, 3]
