@@ -273,6 +273,12 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
     assert resolve_auto(cfg, "ndc")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 10)
     assert resolve_auto(cfg, "box")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 100)
     assert resolve_auto({**cfg, "lr_pose_end": 1e-5}, "ndc")["lr_pose_end"] == 1e-5
+    # the field lr stops decaying at 0.6 of its start in ndc (stop 30: fern's weak modes still fall late), decays
+    # to its end in the box; the presets measured before it keep the full decay
+    assert cfg["lr_field_floor"] is None
+    assert (resolve_auto(cfg, "box")["lr_field_floor"], resolve_auto(cfg, "ndc")["lr_field_floor"]) == (0.0, 0.6)
+    for preset in ("medium", "paper", "refine", "refine_rough"):
+        assert resolve_auto(Barf.resolve(preset, {}).to_dict(), "ndc")["lr_field_floor"] == 0.0
     # the method resolves once (it needs max_size before the images exist) and hands the trainer the result:
     # resolving that again must change nothing (a resolved n_samples must not turn the late samples off)
     for kind in ("box", "ndc"):
@@ -289,6 +295,28 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
     tr.it = tr.steps
     tr._set_lr()
     assert tr.opt_pose.param_groups[0]["lr"] == pytest.approx(AUTO_BY_SPACE["box"]["lr_pose_end"])
+
+
+def test_field_lr_floor_stops_the_decay_there_and_leaves_the_early_run_and_the_pose_lr_alone():
+    """lr_field_floor (a fraction of lr_field): the field's lr follows the exponential schedule until it reaches
+    the floor and stays there; before that step, and for the pose optimiser throughout, the lr is the one without
+    a floor (so a floor below the schedule's value at the compare step leaves the start selection as it was)."""
+    plain, floored = _tiny_trainer(steps=100, lr_field_floor=0.0), _tiny_trainer(steps=100, lr_field_floor=0.2)
+    lr0, lr1 = float(plain.cfg["lr_field"]), float(plain.cfg["lr_field_end"])
+    floor = 0.2 * lr0
+    assert lr1 < floor
+    knee = np.log(lr0 / floor) / np.log(lr0 / lr1)  # the fraction of the run where the schedule reaches the floor
+    for it in range(0, 101, 5):
+        for tr in (plain, floored):
+            tr.it = it
+            tr._set_lr()
+        field_plain, field_floored = (t.opt_field.param_groups[0]["lr"] for t in (plain, floored))
+        if it / 100 < knee:
+            assert field_floored == field_plain
+        else:
+            assert field_floored == pytest.approx(floor) and field_plain <= floor * (1 + 1e-9)
+        assert floored.opt_pose.param_groups[0]["lr"] == plain.opt_pose.param_groups[0]["lr"]
+    assert field_plain == pytest.approx(lr1)  # at the end the plain run is at its end lr, below the floor
 
 
 def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():

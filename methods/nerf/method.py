@@ -122,6 +122,9 @@ class NerfOptions(Options):
                                           "per ray (none: auto, on in ndc, off in the box)")
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
+    lr_field_floor: float | None = option(None, "the field learning rate stops decaying at this fraction of "
+                                          "lr_field (0: it decays to lr_field_end; none: auto, 0.6 in ndc, 0 in "
+                                          "the box; trainer.AUTO_BY_SPACE)", minimum=0.0, maximum=1.0)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
     lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
                                        "ndc, where the last common tilt of the orientations is still moving late; "
@@ -385,7 +388,8 @@ class NerfBase(Method):
                            # the rays and samples resolved for this space (auto: trainer.AUTO_BY_SPACE)
                            **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance",
                                                                  "n_samples_late")},
-                           "lr_pose_end": float(trainer.cfg["lr_pose_end"]), "max_size": max_size,
+                           "lr_pose_end": float(trainer.cfg["lr_pose_end"]),
+                           "lr_field_floor": float(trainer.cfg["lr_field_floor"]), "max_size": max_size,
                            "train_size": [int(trainer.h), int(trainer.w)],
                            "pose_layout": bool(trainer.cfg["pose_layout"]),
                            "steps": trainer.it, "iters_per_s": curve["iters_per_s"],
@@ -718,10 +722,10 @@ def _starts_message(name: str, record: dict) -> str:
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
 # sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only),
 # and one start without a mirror (from identity two and a mirror since stops 28-29, measured at the tiny preset;
-# paper is BARF's protocol).
+# paper is BARF's protocol), and the field lr's full decay (ndc's floor came at stop 30, at the tiny preset).
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256],
                steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False, starts=1,
-               mirror_start=False)
+               mirror_start=False, lr_field_floor=0.0)
 # refine: a good init (another method's poses). The usual two-step practice: the field first fits at the frozen
 # initial poses (pose_warmup), then the poses move with a small lr and a prior that holds them near the init;
 # every grid level open from the start (a coarse-to-fine restart would blur the field that pins the poses).
@@ -732,7 +736,7 @@ _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, n_importance=0, grid_res
 # went 0.13 -> 0.12 deg instead of 0.13 -> 0.62).
 _REFINE = dict(max_size=0, grid_resolutions=[64, 128, 256, 512], n_rays=2048, n_samples=32, n_importance=0,
                smooth_grad=True, steps=2000, pose_warmup=0.4, c2f_start=0.0, c2f_end=0.0, lr_pose=1e-3,
-               lr_pose_end=1e-5, pose_prior=10.0, ndc_density_scale=1.0, balanced_images=False)
+               lr_pose_end=1e-5, pose_prior=10.0, ndc_density_scale=1.0, balanced_images=False, lr_field_floor=0.0)
 # refine_rough: a rough init (degrees off, e.g. transnet's chain): 200 px, planes 32..256, a 10x larger pose lr,
 # translation steps as large as rotation steps (near = 1 units), no prior, a short warm-up and coarse-to-fine over
 # the first 60 % (on fern from transnet chain=graph: 26.9 -> 5.3 deg).
@@ -741,7 +745,7 @@ _REFINE_ROUGH = dict(_REFINE, max_size=200, grid_resolutions=[32, 64, 128, 256],
 _PAPER = dict(field="mlp", width=256, depth=8, n_freqs=10, steps=200000, max_size=400, n_rays=1024,
               n_samples=128, n_importance=0, lr_field=5e-4, lr_field_end=1e-4, lr_pose=1e-3, lr_pose_end=1e-5,
               c2f_start=0.1, c2f_end=0.5, edge_fraction=0.0, num_threads=0, balanced_images=False, starts=1,
-              mirror_start=False,
+              mirror_start=False, lr_field_floor=0.0,
               grid_resolutions=[32, 64, 128, 256], smooth_grad=True)  # these two: only for --set field=triplane|grid
 _PRESETS = {
     "default": {},

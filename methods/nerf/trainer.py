@@ -86,17 +86,26 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # 1.30 / 0.15 deg (translation x100 5.02 / 4.82 / 7.60 / 4.43 -> 4.59 / 4.19 / 6.62 / 4.13, and ate_rel down on all
 # four), synthetic-forward s0-s3 1.77 / 2.12 / 1.79 / 1.71 -> 1.60 / 1.95 / 1.69 / 1.64, the quadrature's tilt again
 # (stop 23); 1.25-1.4x the time of 32 (770-855 s a run, two side by side).
+# lr_field_floor 0.6 in ndc (stop 30; was 0, the field lr decaying 10x to the end): fern's weak modes (the common
+# rotation and the toe, stop 27) were still falling when the run ended, and a field lr that stops decaying sooner
+# lowers them further. The floor holds the lr from 22 % of the run on (0.012), after the starts are compared, so
+# every start and its choice stays as it was. Rotation deg / translation x100 / ate_rel, seeds 0-3: fern 0.47 /
+# 4.59 / 0.0127, 0.67 / 4.19 / 0.0112, 1.30 / 6.62 / 0.0153, 0.995 / 6.14 / 0.0148 -> 0.446 / 4.15 / 0.0115, 0.568
+# / 4.05 / 0.0107, 1.186 / 6.08 / 0.0139, 0.860 / 5.40 / 0.0127; synthetic-forward 1.60 / 4.08 / 0.0178, 1.95 /
+# 5.26 / 0.0278, 1.69 / 4.30 / 0.0222, 1.64 / 4.42 / 0.0207 -> 1.086 / 2.85 / 0.0124, 1.460 / 3.92 / 0.0194, 1.315 /
+# 3.30 / 0.0162, 1.138 / 3.08 / 0.0150; the same time. On fern s1 and s2 floors of 0.3 and 0.4 gained less
+# (methods/nerf/README.md, stop 30). The box keeps the full decay (lego meets its goal there; not re-measured).
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
-            "lr_pose_end": 2e-4, "n_samples_late": 0, "max_size": 100},
+            "lr_pose_end": 2e-4, "n_samples_late": 0, "max_size": 100, "lr_field_floor": 0.0},
     "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
-            "lr_pose_end": 2e-3, "n_samples_late": 48, "max_size": 200},
+            "lr_pose_end": 2e-3, "n_samples_late": 48, "max_size": 200, "lr_field_floor": 0.6},
 }
 
 
 def resolve_auto(config: dict, kind: str) -> dict:
     """config with the options AUTO_BY_SPACE names (n_rays, n_samples, n_importance, steps, balanced_images,
-    lr_pose_end, n_samples_late, max_size) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in
+    lr_pose_end, n_samples_late, max_size, lr_field_floor) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in
     that field space. n_samples_late's auto belongs to the auto n_samples: with n_samples set, it is off."""
     resolved = {**config, **{k: v for k, v in AUTO_BY_SPACE[kind].items() if config.get(k) is None}}
     if config.get("n_samples_late") is None and config.get("n_samples") is not None:
@@ -400,6 +409,8 @@ class NerfTrainer:
             if opt is None:
                 continue
             lr = float(self.cfg[lr0]) * (float(self.cfg[lr1]) / float(self.cfg[lr0])) ** p
+            if opt is self.opt_field:  # the late field keeps a larger step (lr_field_floor, stop 30)
+                lr = max(lr, float(self.cfg[lr0]) * float(self.cfg.get("lr_field_floor") or 0.0))
             for g in opt.param_groups:
                 g["lr"] = lr
 
