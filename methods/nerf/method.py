@@ -594,6 +594,7 @@ class NerfBase(Method):
                     recorder.log_scalar("psnr_train", psnr)
                     recorder.log_scalar("c2f_alpha", trainer.alpha())
                     recorder.log_scalar("lr_pose", trainer.opt_pose.param_groups[0]["lr"] if trainer.opt_pose else 0.0)
+                    recorder.log_scalar("lr_field", trainer.opt_field.param_groups[0]["lr"])  # its floor shows
                     if trainer.opt_pose is not None or it == steps:
                         log_poses(it)
                     progress.update(task, completed=it, info=f"psnr {psnr:.2f}")
