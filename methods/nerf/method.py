@@ -120,7 +120,8 @@ class NerfOptions(Options):
     balanced_images: bool | None = option(None, "every training image gets the same number of rays each step "
                                           "(+-1 in the uniform and in the edge share), instead of a random image "
                                           "per ray (none: auto, on in ndc, off in the box)")
-    lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially)", minimum=1e-12)
+    lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially to lr_field_end, "
+                             "held at lr_field_floor)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
     lr_field_floor: float | None = option(None, "the field learning rate stops decaying at this fraction of "
                                           "lr_field (0: it decays to lr_field_end; none: auto, 0.6 in ndc, 0 in "
