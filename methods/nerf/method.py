@@ -6,8 +6,8 @@ Initial poses (`init`):
                    in ndc, which space=auto picks on LLFF scenes: near = 1 is then the unit of length and far =
                    infinity, ndc_bounds=unbounded). Three starts by default (`starts`, `mirror_start`): two
                    seeds and the depth mirror of the better, since some seeds fall into the depth-reversed
-                   mirror of the camera layout or another lost basin; the start that fits the images better goes
-                   on
+                   mirror of the camera layout or another lost basin; the start that fits the images better
+                   goes on
   noise            reference @ se3_exp(n), n ~ N(0, init_noise^2 I_6) (BARF's Blender protocol, see poses.py);
                    declares the reference poses
   reference        the scene's reference poses (nerf's default: known poses); declares the reference poses

@@ -105,8 +105,9 @@ AUTO_BY_SPACE = {
 
 def resolve_auto(config: dict, kind: str) -> dict:
     """config with the options AUTO_BY_SPACE names (n_rays, n_samples, n_importance, steps, balanced_images,
-    lr_pose_end, n_samples_late, max_size, lr_field_floor) left at None (auto) set from AUTO_BY_SPACE[kind]: the values measured best in
-    that field space. n_samples_late's auto belongs to the auto n_samples: with n_samples set, it is off."""
+    lr_pose_end, n_samples_late, max_size, lr_field_floor) left at None (auto) set from AUTO_BY_SPACE[kind]: the
+    values measured best in that field space. n_samples_late's auto belongs to the auto n_samples: with n_samples
+    set, it is off."""
     resolved = {**config, **{k: v for k, v in AUTO_BY_SPACE[kind].items() if config.get(k) is None}}
     if config.get("n_samples_late") is None and config.get("n_samples") is not None:
         resolved["n_samples_late"] = 0
@@ -404,13 +405,15 @@ class NerfTrainer:
             self.occupancy_active = True
 
     def _set_lr(self) -> None:
+        """Each optimiser's lr decays exponentially from its start to its end over the run, held at a floor (a
+        fraction of the start: the field's lr_field_floor, stop 30; the pose lr has none)."""
         p = self.it / max(self.steps, 1)
-        for opt, lr0, lr1 in [(self.opt_field, "lr_field", "lr_field_end"), (self.opt_pose, "lr_pose", "lr_pose_end")]:
+        for opt, lr0, lr1, floor in [(self.opt_field, "lr_field", "lr_field_end", float(self.cfg["lr_field_floor"])),
+                                     (self.opt_pose, "lr_pose", "lr_pose_end", 0.0)]:
             if opt is None:
                 continue
-            lr = float(self.cfg[lr0]) * (float(self.cfg[lr1]) / float(self.cfg[lr0])) ** p
-            if opt is self.opt_field:  # the late field keeps a larger step (lr_field_floor, stop 30)
-                lr = max(lr, float(self.cfg[lr0]) * float(self.cfg.get("lr_field_floor") or 0.0))
+            start = float(self.cfg[lr0])
+            lr = max(start * (float(self.cfg[lr1]) / start) ** p, start * floor)
             for g in opt.param_groups:
                 g["lr"] = lr
 
