@@ -319,6 +319,24 @@ def test_field_lr_floor_stops_the_decay_there_and_leaves_the_early_run_and_the_p
     assert field_plain == pytest.approx(lr1)  # at the end the plain run is at its end lr, below the floor
 
 
+def test_field_lr_floor_above_the_schedule_waits_for_the_compare_step_then_lifts_the_lr():
+    """A floor above the schedule's value at start_steps (where a run from identity compares its starts) leaves
+    every step before it on the plain schedule, so the starts and their choice cannot change, and holds the lr at
+    the floor from that step on."""
+    plain = _tiny_trainer(steps=100, lr_field_floor=0.0, start_steps=0.3)
+    held = _tiny_trainer(steps=100, lr_field_floor=1.0, start_steps=0.3)
+    lr0 = float(held.cfg["lr_field"])
+    for it in range(0, 101):
+        for tr in (plain, held):
+            tr.it = it
+            tr._set_lr()
+        field_plain, field_held = (t.opt_field.param_groups[0]["lr"] for t in (plain, held))
+        if it < 30:
+            assert field_held == field_plain
+        else:
+            assert field_held == pytest.approx(lr0) and field_plain < 0.6 * lr0
+
+
 def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():
     """balanced_images: per step each training image gets n // N or one more of the uniform rays and of the edge
     rays (a held-out image none), an edge ray lands in the image it was drawn for, and inside an image the edge
