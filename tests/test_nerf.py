@@ -273,10 +273,10 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
     assert resolve_auto(cfg, "ndc")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 10)
     assert resolve_auto(cfg, "box")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 100)
     assert resolve_auto({**cfg, "lr_pose_end": 1e-5}, "ndc")["lr_pose_end"] == 1e-5
-    # the field lr stops decaying at 0.6 of its start in ndc (stop 30: fern's weak modes still fall late), decays
-    # to its end in the box; the presets measured before it keep the full decay
+    # in ndc the field lr is back at its start once the starts are compared (stops 30-31: fern's weak modes still
+    # fall late), in the box it decays to its end; the presets measured before it keep the full decay
     assert cfg["lr_field_floor"] is None
-    assert (resolve_auto(cfg, "box")["lr_field_floor"], resolve_auto(cfg, "ndc")["lr_field_floor"]) == (0.0, 0.6)
+    assert (resolve_auto(cfg, "box")["lr_field_floor"], resolve_auto(cfg, "ndc")["lr_field_floor"]) == (0.0, 1.0)
     for preset in ("medium", "paper", "refine", "refine_rough"):
         assert resolve_auto(Barf.resolve(preset, {}).to_dict(), "ndc")["lr_field_floor"] == 0.0
     # the method resolves once (it needs max_size before the images exist) and hands the trainer the result:

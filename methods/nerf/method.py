@@ -123,9 +123,10 @@ class NerfOptions(Options):
     lr_field: float = option(0.02, "field Adam learning rate at the start (decays exponentially to lr_field_end, "
                              "held at lr_field_floor)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
-    lr_field_floor: float | None = option(None, "the field learning rate stops decaying at this fraction of "
-                                          "lr_field (0: it decays to lr_field_end; none: auto, 0.6 in ndc, 0 in "
-                                          "the box; trainer.AUTO_BY_SPACE)", minimum=0.0, maximum=1.0)
+    lr_field_floor: float | None = option(None, "from start_steps of the run on (where starts are compared) the "
+                                          "field learning rate is held at least at this fraction of lr_field (0: "
+                                          "it decays to lr_field_end; none: auto, 1.0 in ndc, 0 in the box; "
+                                          "trainer.AUTO_BY_SPACE)", minimum=0.0, maximum=1.0)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
     lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
                                        "ndc, where the last common tilt of the orientations is still moving late; "
@@ -724,7 +725,7 @@ def _starts_message(name: str, record: dict) -> str:
 # partial overrides of NerfOptions' defaults. medium, paper and the refine presets keep balanced_images off, the
 # sampling their numbers were measured with (ndc's auto turned it on later, measured at the tiny preset only),
 # and one start without a mirror (from identity two and a mirror since stops 28-29, measured at the tiny preset;
-# paper is BARF's protocol), and the field lr's full decay (ndc's floor came at stop 30, at the tiny preset).
+# paper is BARF's protocol), and the field lr's full decay (ndc's floor came at stops 30-31, at the tiny preset).
 _MEDIUM = dict(max_size=100, n_rays=4096, n_samples=32, n_importance=0, grid_resolutions=[16, 32, 64, 128, 256],
                steps=20000, lr_pose=5e-3, lr_pose_end=1e-4, num_threads=0, balanced_images=False, starts=1,
                mirror_start=False, lr_field_floor=0.0)

@@ -95,11 +95,18 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # 5.26 / 0.0278, 1.69 / 4.30 / 0.0222, 1.64 / 4.42 / 0.0207 -> 1.086 / 2.85 / 0.0124, 1.460 / 3.92 / 0.0194, 1.315 /
 # 3.30 / 0.0162, 1.138 / 3.08 / 0.0150; the same time. On fern s1 and s2 floors of 0.3 and 0.4 gained less
 # (methods/nerf/README.md, stop 30). The box keeps the full decay (lego meets its goal there; not re-measured).
+# Then the floor waits for start_steps (stop 31), so no floor can change the starts, and in ndc it is 1.0: the field
+# lr decays while the starts train and is back at lr_field from the compare step to the end. Against 0.6, seeds
+# 0-3: fern 0.446 / 4.15 / 0.0115, 0.568 / 4.05 / 0.0107, 1.186 / 6.08 / 0.0139, 0.860 / 5.40 / 0.0127 -> 0.473 /
+# 3.71 / 0.0098, 0.592 / 3.68 / 0.0093, 1.014 / 5.69 / 0.0132, 0.820 / 5.24 / 0.0124; synthetic-forward
+# 1.086 / 2.85 / 0.0124, 1.460 / 3.92 / 0.0194, 1.315 / 3.30 / 0.0162, 1.138 / 3.08 / 0.0150 -> 0.839 / 2.23 /
+# 0.0095, 1.263 / 3.39 / 0.0171, 1.113 / 2.75 / 0.0140, 0.946 / 2.54 / 0.0125; translation and ate_rel lower on
+# every run, the rotation on all but fern s0 and s1 (+0.03, inside the late pitch's wander); the same time.
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
             "lr_pose_end": 2e-4, "n_samples_late": 0, "max_size": 100, "lr_field_floor": 0.0},
     "ndc": {"n_rays": 1024, "n_samples": 16, "n_importance": 0, "steps": 12000, "balanced_images": True,
-            "lr_pose_end": 2e-3, "n_samples_late": 48, "max_size": 200, "lr_field_floor": 0.6},
+            "lr_pose_end": 2e-3, "n_samples_late": 48, "max_size": 200, "lr_field_floor": 1.0},
 }
 
 
