@@ -274,11 +274,19 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
     assert resolve_auto(cfg, "box")["lr_pose_end"] == pytest.approx(cfg["lr_pose"] / 100)
     assert resolve_auto({**cfg, "lr_pose_end": 1e-5}, "ndc")["lr_pose_end"] == 1e-5
     # in ndc the field lr is back at its start once the starts are compared (stops 30-31: fern's weak modes still
-    # fall late), in the box it decays to its end; the presets measured before it keep the full decay
+    # fall late), for barf lifted to 1.5x its start (stop 32; NeRF-- diverged there), in the box it decays to its
+    # end; the presets measured before it keep the full decay, and a value set wins
     assert cfg["lr_field_floor"] is None
     assert (resolve_auto(cfg, "box")["lr_field_floor"], resolve_auto(cfg, "ndc")["lr_field_floor"]) == (0.0, 1.0)
+    for cls, in_ndc in ((Barf, 1.5), (NerfMM, 1.0), (Nerf, 1.0)):
+        method = cls.create("tiny")
+        assert (method.resolved_config("box")["lr_field_floor"], method.resolved_config("ndc")["lr_field_floor"]) \
+            == (0.0, in_ndc)
+        assert cls.create("tiny", lr_field_floor=0.6).resolved_config("ndc")["lr_field_floor"] == 0.6
+        assert method.resolved_config("ndc")["n_samples_late"] == resolve_auto(cfg, "ndc")["n_samples_late"]
     for preset in ("medium", "paper", "refine", "refine_rough"):
         assert resolve_auto(Barf.resolve(preset, {}).to_dict(), "ndc")["lr_field_floor"] == 0.0
+        assert Barf.create(preset).resolved_config("ndc")["lr_field_floor"] == 0.0
     # the method resolves once (it needs max_size before the images exist) and hands the trainer the result:
     # resolving that again must change nothing (a resolved n_samples must not turn the late samples off)
     for kind in ("box", "ndc"):
@@ -319,13 +327,14 @@ def test_field_lr_floor_stops_the_decay_there_and_leaves_the_early_run_and_the_p
     assert field_plain == pytest.approx(lr1)  # at the end the plain run is at its end lr, below the floor
 
 
-def test_field_lr_floor_above_the_schedule_waits_for_the_compare_step_then_lifts_the_lr():
+@pytest.mark.parametrize("floor", [1.0, 1.5])
+def test_field_lr_floor_above_the_schedule_waits_for_the_compare_step_then_lifts_the_lr(floor):
     """A floor above the schedule's value at start_steps (where a run from identity compares its starts) leaves
     every step before it on the plain schedule, so the starts and their choice cannot change, and holds the lr at
-    the floor from that step on."""
+    the floor from that step on: back at lr_field (1.0), or past it (1.5, the ndc auto since stop 32)."""
     plain = _tiny_trainer(steps=100, lr_field_floor=0.0, start_steps=0.3)
-    held = _tiny_trainer(steps=100, lr_field_floor=1.0, start_steps=0.3)
-    lr0 = float(held.cfg["lr_field"])
+    held = _tiny_trainer(steps=100, lr_field_floor=floor, start_steps=0.3)
+    lr_field = float(held.cfg["lr_field"])
     for it in range(0, 101):
         for tr in (plain, held):
             tr.it = it
@@ -334,7 +343,7 @@ def test_field_lr_floor_above_the_schedule_waits_for_the_compare_step_then_lifts
         if it < 30:
             assert field_held == field_plain
         else:
-            assert field_held == pytest.approx(lr0) and field_plain < 0.6 * lr0
+            assert field_held == pytest.approx(floor * lr_field) and field_plain < 0.6 * lr_field
 
 
 def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():
@@ -1098,6 +1107,16 @@ def test_auto_max_size_trains_ndc_at_200_px():
         result = run_on_scene(method, scene)
         assert result.stats["max_size"] == (200 if max_size is None else max_size)
         assert result.stats["train_size"] == [size, size]
+
+
+def test_a_methods_own_auto_reaches_the_trainer():
+    """Barf.auto_by_space (the field lr at 1.5x its start after the starts, in ndc) is what a run trains with, and
+    says so in its stats; NeRF-- keeps AUTO_BY_SPACE's 1.0 (stop 32: at 1.5 it diverged on fern)."""
+    scene = _rotation_scene(n=3, size=40)
+    for cls, floor in ((Barf, 1.5), (NerfMM, 1.0)):
+        method = cls.create("default", **{**REDUCED, "max_size": 0, "steps": 2, "n_rays": 32, "n_samples": 4},
+                            space="ndc", init="identity")
+        assert run_on_scene(method, scene).stats["lr_field_floor"] == floor
 
 
 class _ScaledBall(_BallField):

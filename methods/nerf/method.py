@@ -124,9 +124,10 @@ class NerfOptions(Options):
                              "held at lr_field_floor)", minimum=1e-12)
     lr_field_end: float = option(0.002, "field learning rate at the end", minimum=1e-12)
     lr_field_floor: float | None = option(None, "from start_steps of the run on (where starts are compared) the "
-                                          "field learning rate is held at least at this fraction of lr_field (0: "
-                                          "it decays to lr_field_end; none: auto, 1.0 in ndc, 0 in the box; "
-                                          "trainer.AUTO_BY_SPACE)", minimum=0.0, maximum=1.0)
+                                          "field learning rate is held at least at this multiple of lr_field (0: "
+                                          "it decays to lr_field_end; above 1: lifted past its start; none: auto, "
+                                          "in ndc 1.5 for barf and 1.0 for nerfmm and nerf, 0 in the box; "
+                                          "trainer.AUTO_BY_SPACE, Barf.auto_by_space)", minimum=0.0, maximum=4.0)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
     lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
                                        "ndc, where the last common tilt of the orientations is still moving late; "
@@ -262,10 +263,21 @@ class NerfBase(Method):
     learn_focal = False
     coarse_to_fine = True
 
+    # this method's autos where they differ from trainer.AUTO_BY_SPACE's, per field space (for options left at None)
+    auto_by_space: dict = {}
+
     def __init__(self, options: NerfOptions, device: str = "cpu", seed: int = 0) -> None:
         super().__init__(options, device, seed)
         # the trainer and the field read a plain dict (they are also driven directly by tests and benchmarks)
         self.config = options.to_dict()
+
+    def resolved_config(self, kind: str) -> dict:
+        """self.config with the options left at None (auto) set for field space `kind`: this method's
+        auto_by_space first, then trainer.AUTO_BY_SPACE."""
+        from methods.nerf.trainer import resolve_auto
+
+        own = {k: v for k, v in self.auto_by_space.get(kind, {}).items() if self.config.get(k) is None}
+        return resolve_auto({**self.config, **own}, kind)
 
     @classmethod
     def reference_needs(cls, options: NerfOptions) -> frozenset[str]:
@@ -301,7 +313,7 @@ class NerfBase(Method):
 
     # ---------------------------------------------------------------------------------------------
     def run(self, inputs, recorder, probe) -> MethodResult:
-        from methods.nerf.trainer import NerfTrainer, resolve_auto
+        from methods.nerf.trainer import NerfTrainer
 
         opts = self.options
         timer = StageTimer()
@@ -332,7 +344,7 @@ class NerfBase(Method):
                     opts.init, inputs.bounds is not None, init_poses[train])
                 # the autos of this field space, resolved once: max_size is needed before the images exist, and the
                 # trainer gets the resolved config (its own resolve_auto is then a no-op)
-                resolved = resolve_auto(self.config, kind)
+                resolved = self.resolved_config(kind)
                 max_size = int(resolved["max_size"])
                 images, K = self._prepare_images(inputs, K_scene, max_size)
                 c, s = (np.zeros(3), 1.0)
@@ -767,6 +779,17 @@ class Barf(NerfBase):
     name = "barf"
     description = "BARF: NeRF with joint se(3) pose refinement and coarse-to-fine encoding (torch)"
     presets = {k: dict(v) for k, v in _PRESETS.items()}
+    # in ndc the field lr is 1.5x its start once the starts are compared (stop 32; AUTO_BY_SPACE's 1.0 is its
+    # start). Against 1.0, rotation deg / translation x100 / ate_rel, seeds 0-3 from identity: synthetic-forward
+    # 0.839 / 2.23 / 0.0095, 1.263 / 3.39 / 0.0171, 1.113 / 2.75 / 0.0140, 0.946 / 2.54 / 0.0125 -> 0.739 / 1.98 /
+    # 0.0094, 1.018 / 2.75 / 0.0131, 1.026 / 2.39 / 0.0114, 0.847 / 2.27 / 0.0102 (all three lower on every seed);
+    # fern 0.473 / 3.71 / 0.0098, 0.592 / 3.68 / 0.0093, 1.014 / 5.69 / 0.0132, 0.820 / 5.24 / 0.0124 -> 0.494 /
+    # 3.58 / 0.0095, 0.526 / 4.00 / 0.0106, 0.916 / 5.24 / 0.0128, 0.748 / 5.05 / 0.0119 (the rotation's mean 0.725
+    # -> 0.671 deg); the same time. 2.0 adds per-camera noise (fern s1 0.745 deg). NeRF-- keeps 1.0: at 1.5 its
+    # fern s0 went 1.405 -> 11.7 deg (a common pitch of +10 deg grew after the compare step; it opens every band
+    # from the start and learns the focal), and NeRF with frozen poses has no pose to gain (methods/nerf/README.md,
+    # stop 32).
+    auto_by_space = {"ndc": {"lr_field_floor": 1.5}}
 
 
 class NerfMM(NerfBase):

@@ -413,9 +413,10 @@ class NerfTrainer:
 
     def _set_lr(self) -> None:
         """Each optimiser's lr decays exponentially from its start to its end over the run, held at a floor (a
-        fraction of the start) from `start_steps` of the run on: the field's lr_field_floor (stop 30), the pose lr
-        none. The floor waits for start_steps, where a run from identity compares its starts, so that no floor can
-        change them or their choice (a floor above the schedule's value there lifts the lr once they are compared)."""
+        multiple of the start; above 1 it lifts the lr past the start) from `start_steps` of the run on: the field's
+        lr_field_floor (stop 30), the pose lr none. The floor waits for start_steps, where a run from identity
+        compares its starts, so that no floor can change them or their choice (a floor above the schedule's value
+        there lifts the lr once they are compared)."""
         p = self.it / max(self.steps, 1)
         field_floor = float(self.cfg["lr_field_floor"]) if p >= float(self.cfg["start_steps"]) else 0.0
         for opt, lr0, lr1, floor in [(self.opt_field, "lr_field", "lr_field_end", field_floor),
