@@ -102,6 +102,7 @@ from methods.nerf.render import composite, render_weights, sample_deltas
 # 1.086 / 2.85 / 0.0124, 1.460 / 3.92 / 0.0194, 1.315 / 3.30 / 0.0162, 1.138 / 3.08 / 0.0150 -> 0.839 / 2.23 /
 # 0.0095, 1.263 / 3.39 / 0.0171, 1.113 / 2.75 / 0.0140, 0.946 / 2.54 / 0.0125; translation and ate_rel lower on
 # every run, the rotation on all but fern s0 and s1 (+0.03, inside the late pitch's wander); the same time.
+# barf lifts it to 1.5 in ndc (stop 32), its own auto on top of these: methods.nerf.method.Barf.auto_by_space.
 AUTO_BY_SPACE = {
     "box": {"n_rays": 1024, "n_samples": 8, "n_importance": 24, "steps": 12000, "balanced_images": False,
             "lr_pose_end": 2e-4, "n_samples_late": 0, "max_size": 100, "lr_field_floor": 0.0},
