@@ -346,33 +346,6 @@ def test_field_lr_floor_above_the_schedule_waits_for_the_compare_step_then_lifts
             assert field_held == pytest.approx(floor * lr_field) and field_plain < 0.6 * lr_field
 
 
-def test_coarse_floor_lifts_only_the_coarse_levels_and_only_from_the_compare_step():
-    """lr_coarse_floor: the coarse half of the field's levels (here the first of two triplane levels) is its own Adam group;
-    before start_steps every group follows the plain schedule, from there the coarse group sits at lr_coarse_floor
-    and the rest (the fine level and the decoder) at lr_field_floor; the pose lr never changes. Unset, the groups
-    share one lr throughout."""
-    plain = _tiny_trainer(steps=100, lr_field_floor=1.5, start_steps=0.3)
-    coarse = _tiny_trainer(steps=100, lr_field_floor=1.5, lr_coarse_floor=3.0, start_steps=0.3)
-    groups = coarse.opt_field.param_groups
-    assert [g["coarse"] for g in groups] == [True, False]
-    assert [id(p) for p in groups[0]["params"]] == [id(coarse.field.planes[0])]
-    n_field = sum(1 for _ in coarse.field.parameters())
-    assert sum(len(g["params"]) for g in groups) == n_field  # every field parameter in exactly one group
-    lr_field = float(coarse.cfg["lr_field"])
-    for it in range(0, 101):
-        for tr in (plain, coarse):
-            tr.it = it
-            tr._set_lr()
-        lr_coarse, lr_rest = (g["lr"] for g in coarse.opt_field.param_groups)
-        assert len({g["lr"] for g in plain.opt_field.param_groups}) == 1
-        assert lr_rest == plain.opt_field.param_groups[-1]["lr"]
-        if it < 30:
-            assert lr_coarse == lr_rest
-        else:
-            assert lr_coarse == pytest.approx(3.0 * lr_field) and lr_rest == pytest.approx(1.5 * lr_field)
-        assert coarse.opt_pose.param_groups[0]["lr"] == plain.opt_pose.param_groups[0]["lr"]
-
-
 def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():
     """balanced_images: per step each training image gets n // N or one more of the uniform rays and of the edge
     rays (a held-out image none), an edge ray lands in the image it was drawn for, and inside an image the edge

@@ -128,9 +128,6 @@ class NerfOptions(Options):
                                           "it decays to lr_field_end; above 1: lifted past its start; none: auto, "
                                           "in ndc 1.5 for barf and 1.0 for nerfmm and nerf, 0 in the box; "
                                           "trainer.AUTO_BY_SPACE, Barf.auto_by_space)", minimum=0.0, maximum=4.0)
-    lr_coarse_floor: float | None = option(None, "the floor of the coarse half of the field's levels (triplane, "
-                                           "grid), the same from start_steps on (none: lr_field_floor)",
-                                           minimum=0.0, maximum=4.0)
     lr_pose: float = option(2e-2, "pose (and focal) Adam learning rate at the start", minimum=1e-12)
     lr_pose_end: float | None = option(None, "pose learning rate at the end (none: auto, 2e-4 in the box, 2e-3 in "
                                        "ndc, where the last common tilt of the orientations is still moving late; "
@@ -611,7 +608,7 @@ class NerfBase(Method):
                     recorder.log_scalar("psnr_train", psnr)
                     recorder.log_scalar("c2f_alpha", trainer.alpha())
                     recorder.log_scalar("lr_pose", trainer.opt_pose.param_groups[0]["lr"] if trainer.opt_pose else 0.0)
-                    recorder.log_scalar("lr_field", trainer.opt_field.param_groups[-1]["lr"])  # its floor shows
+                    recorder.log_scalar("lr_field", trainer.opt_field.param_groups[0]["lr"])  # its floor shows
                     if trainer.opt_pose is not None or it == steps:
                         log_poses(it)
                     progress.update(task, completed=it, info=f"psnr {psnr:.2f}")

@@ -177,7 +177,7 @@ class NerfTrainer:
         self.background = 1.0 if config["white_background"] else None
         # not fused=True: 1.0 against 3.0 ms a step on one core, but no end-to-end gain measurable, and the rounding
         # change alone turned synthetic-forward from identity (tiny, seed 0) from 2.4 deg into a 14.4 deg failure
-        self.opt_field = torch.optim.Adam(self._field_groups(), lr=float(config["lr_field"]))
+        self.opt_field = torch.optim.Adam(self.field.parameters(), lr=float(config["lr_field"]))
         pose_params = [self.poses.xi] + ([self.poses.layout] if self.poses.layout is not None else []) \
             + ([self.log_focal] if learn_focal else [])
         self.opt_pose = torch.optim.Adam(pose_params, lr=float(config["lr_pose"])) if refine_poses else None
@@ -412,17 +412,6 @@ class NerfTrainer:
                 self.occupancy.refresh(lambda x: self.field(x, alpha)[0])
             self.occupancy_active = True
 
-    def _field_groups(self) -> list[dict]:
-        """The field's parameters as Adam groups: the coarse half of the levels (planes or grids) first, tagged
-        coarse, then the rest. Adam's update is per parameter, so the groups alone change no number."""
-        levels = getattr(self.field, "planes", None) or getattr(self.field, "grids", None)
-        if levels is None:
-            return [{"params": list(self.field.parameters()), "coarse": False}]
-        coarse = [p for p in list(levels)[: len(levels) // 2]]
-        ids = {id(p) for p in coarse}
-        return [{"params": coarse, "coarse": True},
-                {"params": [p for p in self.field.parameters() if id(p) not in ids], "coarse": False}]
-
     def _set_lr(self) -> None:
         """Each optimiser's lr decays exponentially from its start to its end over the run, held at a floor (a
         multiple of the start; above 1 it lifts the lr past the start) from `start_steps` of the run on: the field's
@@ -430,19 +419,15 @@ class NerfTrainer:
         compares its starts, so that no floor can change them or their choice (a floor above the schedule's value
         there lifts the lr once they are compared)."""
         p = self.it / max(self.steps, 1)
-        after = p >= float(self.cfg["start_steps"])
-        field_floor = float(self.cfg["lr_field_floor"]) if after else 0.0
+        field_floor = float(self.cfg["lr_field_floor"]) if p >= float(self.cfg["start_steps"]) else 0.0
         for opt, lr0, lr1, floor in [(self.opt_field, "lr_field", "lr_field_end", field_floor),
                                      (self.opt_pose, "lr_pose", "lr_pose_end", 0.0)]:
             if opt is None:
                 continue
             start = float(self.cfg[lr0])
-            decayed = start * (float(self.cfg[lr1]) / start) ** p
+            lr = max(start * (float(self.cfg[lr1]) / start) ** p, start * floor)
             for g in opt.param_groups:
-                g_floor = floor
-                if g.get("coarse") and after and self.cfg.get("lr_coarse_floor") is not None:
-                    g_floor = float(self.cfg["lr_coarse_floor"])
-                g["lr"] = max(decayed, start * g_floor)
+                g["lr"] = lr
 
     def step(self) -> float:
         """One iteration on `n_rays` random pixels of random training images. Returns the MSE."""
