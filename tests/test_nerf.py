@@ -346,31 +346,6 @@ def test_field_lr_floor_above_the_schedule_waits_for_the_compare_step_then_lifts
             assert field_held == pytest.approx(floor * lr_field) and field_plain < 0.6 * lr_field
 
 
-def test_pose_average_returns_the_mean_of_the_tail_and_leaves_training_alone():
-    """pose_average=0.25 over 20 steps: final_poses is the mean of the poses after steps 16-20 (rotations by the
-    nearest rotation to their summed matrices, centres by their mean), a proper rotation, and not the last step's
-    poses; the losses and the last step's poses are bitwise those of a run without it; at 0 final_poses is the
-    current poses."""
-    from harness.core.geometry import is_rotation, project_rotation
-
-    plain, averaged = _tiny_trainer(steps=20), _tiny_trainer(steps=20, pose_average=0.25)
-    tail = []
-    for it in range(20):
-        assert plain.step() == averaged.step()
-        if it >= 15:
-            tail.append(averaged.current_poses())
-    np.testing.assert_array_equal(plain.current_poses(), averaged.current_poses())
-    np.testing.assert_array_equal(plain.final_poses(), plain.current_poses())
-    final = averaged.final_poses()
-    assert averaged._pose_count == 5
-    tail = np.stack(tail)
-    np.testing.assert_allclose(final[:, :3, 3], tail[:, :, :3, 3].mean(0), atol=1e-12)
-    np.testing.assert_allclose(final[:, :3, :3], project_rotation(tail[:, :, :3, :3].mean(0)), atol=1e-12)
-    assert is_rotation(final[:, :3, :3]) and np.all(final[:, 3] == [0, 0, 0, 1])
-    free = np.arange(4) > 0  # _tiny_trainer fixes camera 0
-    assert np.abs(final[free] - averaged.current_poses()[free]).max() > 1e-6  # the cameras moved in the tail
-
-
 def test_balanced_images_give_every_training_image_its_share_and_edge_rays_stay_in_their_image():
     """balanced_images: per step each training image gets n // N or one more of the uniform rays and of the edge
     rays (a held-out image none), an edge ray lands in the image it was drawn for, and inside an image the edge

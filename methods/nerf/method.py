@@ -138,10 +138,6 @@ class NerfOptions(Options):
                                "(poses.PoseCorrections; off by default: it helps barf on fern a little, ties on "
                                "synthetic-forward and hurts NeRF--; methods/nerf/README.md, stop 25)")
     pose_warmup: float = option(0.0, "fraction of the run before poses start to move", minimum=0.0, maximum=1.0)
-    pose_average: float = option(0.0, "return the mean of the poses over this last fraction of the run "
-                                 "(Polyak-Ruppert: each camera's rotations by their chordal mean, its centres by "
-                                 "their mean; training is unchanged) instead of the last step's; 0: the last step's",
-                                 minimum=0.0, maximum=0.5)
     starts: int | None = option(None, "train this many starts (the run's seed, then seeds drawn from it) for "
                                 "start_steps each, and go on with the first unless another fits the images "
                                 "start_margin_db better (psnr over the last 250 of those steps): from identity a "
@@ -401,7 +397,7 @@ class NerfBase(Method):
             curve = self._train(trainer, inputs, recorder, probe, train, view, norm_from_world, timer, make_trainer)
             trainer = curve.pop("trainer")
             world_from_norm = np.linalg.inv(norm_from_world)
-            est = self._to_world(trainer.final_poses(), world_from_norm, s)
+            est = self._to_world(trainer.current_poses(), world_from_norm, s)
             stats: dict = {"space": kind, "space_reason": why, "fix_first": bool(fixed.any()),
                            # the rays and samples resolved for this space (auto: trainer.AUTO_BY_SPACE)
                            **{k: int(trainer.cfg[k]) for k in ("n_rays", "n_samples", "n_importance",
@@ -575,9 +571,7 @@ class NerfBase(Method):
 
         def log_poses(step: int) -> None:
             recorder.set_step(step)
-            # the last step shows (and scores) the poses the run returns: with pose_average, the mean
-            est = self._to_world(trainer.final_poses() if step == steps else trainer.current_poses(),
-                                 world_from_norm, s)
+            est = self._to_world(trainer.current_poses(), world_from_norm, s)
             probe.poses(est, train, step=step, protocol="barf")
             if (step // opts.log_every) % camera_every == 0 or step == steps:
                 recorder.log_cameras(est, inputs.K, sizes, train)

@@ -26,8 +26,6 @@ import torch
 
 from torch.profiler import record_function
 
-from harness.core.geometry import project_rotation
-
 from methods.nerf.encoding import c2f_alpha
 from methods.nerf.field import make_field
 from methods.nerf.occupancy import OccupancyGrid
@@ -176,8 +174,6 @@ class NerfTrainer:
         self.poses = PoseCorrections(world_from_cam_init, fixed | (not refine_poses), pivot_depth,
                                      self.trans_scale, bool(self.cfg.get("pose_layout", False))).to(self.device)
         self.log_focal = torch.nn.Parameter(torch.zeros((), device=self.device))
-        self._pose_sum: np.ndarray | None = None  # pose_average's running sum, (N, 4, 4), and its count
-        self._pose_count = 0
         self.background = 1.0 if config["white_background"] else None
         # not fused=True: 1.0 against 3.0 ms a step on one core, but no end-to-end gain measurable, and the rounding
         # change alone turned synthetic-forward from identity (tiny, seed 0) from 2.4 deg into a 14.4 deg failure
@@ -461,33 +457,7 @@ class NerfTrainer:
             if self.opt_pose is not None and self.it >= float(self.cfg.get("pose_warmup", 0.0)) * self.steps:
                 self.opt_pose.step()
         self.it += 1
-        self._accumulate_poses()
         return float(loss.detach())
-
-    def _accumulate_poses(self) -> None:
-        """pose_average: sum every step's poses over the run's last fraction (final_poses divides). Why: late in
-        a forward-facing run the poses jitter along the weak modes from one hundred steps to the next (fern:
-        the common pitch by 0.2-0.3 deg) while the field, at its lr floor, keeps moving; the mean of the tail is
-        Polyak-Ruppert averaging, and it reads the poses only, so training and its numbers stay the same."""
-        frac = float(self.cfg.get("pose_average", 0.0))
-        if frac <= 0 or self.opt_pose is None or self.it <= (1.0 - frac) * self.steps:
-            return
-        poses = self.current_poses()
-        if self._pose_sum is None:
-            self._pose_sum, self._pose_count = np.zeros_like(poses), 0
-        self._pose_sum += poses
-        self._pose_count += 1
-
-    def final_poses(self) -> np.ndarray:
-        """The poses (N, 4, 4) the run returns: with pose_average and steps in its window, the mean over them
-        (rotation: the nearest rotation to the summed matrices, the chordal L2 mean; centre: the mean), else
-        the current poses."""
-        if self._pose_sum is None:
-            return self.current_poses()
-        mean = self._pose_sum / self._pose_count
-        mean[:, :3, :3] = project_rotation(mean[:, :3, :3])
-        mean[:, 3] = (0.0, 0.0, 0.0, 1.0)
-        return mean
 
     @torch.no_grad()
     def render_image(self, i: int, world_from_cam: torch.Tensor | None = None, chunk: int = 4096):
