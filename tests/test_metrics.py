@@ -411,3 +411,30 @@ def test_barf_rotation_modes_recover_a_common_rotation_and_a_toe_gain():
     # no error, no modes
     exact = m.barf_rotation_modes(ref, ref)
     assert np.abs(exact["common_deg"]).max() < 1e-9 and abs(exact["toe_deg_per_unit"]) < 1e-9
+
+
+def test_barf_orientation_alignment_removes_a_common_turn_that_the_centres_book_as_rotation_error():
+    # the forward-facing grid of the test above, seen through a Sim(3) (rotation, shift, scale 2.5); the
+    # estimate's orientations then all turned by 0.5 deg about x in the world (centres kept): BARF's alignment
+    # fits the centres exactly and books the turn on every camera, the orientation alignment takes it out and
+    # pays for it in the centres' fit (the turn about x moves the grid's centres, spread in y, by 0.5 deg)
+    rng = np.random.default_rng(1)
+    xs, ys = np.meshgrid(np.linspace(-2, 2, 5), np.linspace(-1, 1, 4))
+    centres = np.column_stack([xs.ravel(), ys.ravel(), 0.1 * rng.standard_normal(20)])
+    ref = np.stack([g.make_pose(g.so3_exp(np.radians(rng.normal(0, 2, 3))), c) for c in centres])
+    R, t, s = g.so3_exp(np.array([0.3, -0.2, 0.5])), np.array([1.0, -2.0, 0.5]), 2.5
+    est = g.apply_sim3_to_poses(ref, R.T, -R.T @ t / s, 1.0 / s)  # ref = s R est + t
+    exact = m.barf_orientation_alignment(est, ref)
+    assert exact["rot_deg"].max() < 1e-6 and exact["angle_deg"] < 1e-6
+    assert max(exact["centre_rms"]) < 1e-9
+    turned = est.copy()
+    turned[:, :3, :3] = g.so3_exp(np.radians(0.5) * (R.T @ np.array([1.0, 0.0, 0.0]))) @ est[:, :3, :3]
+    barf_rot, _ = m.barf_errors(turned, ref)
+    np.testing.assert_allclose(barf_rot, 0.5, atol=1e-6)
+    check = m.barf_orientation_alignment(turned, ref)
+    assert check["rot_deg"].max() < 1e-6
+    assert check["angle_deg"] == pytest.approx(0.5, abs=1e-6)
+    rms_barf, rms_orient = check["centre_rms"]
+    # the y spread of the grid (rms 0.75) turned by 0.5 deg: about 0.0065 units
+    assert rms_barf < 1e-9 and rms_orient == pytest.approx(np.radians(0.5) * np.sqrt(np.mean(
+        np.sum((centres - centres.mean(0))[:, 1:] ** 2, axis=1))), rel=0.02)

@@ -196,6 +196,36 @@ def barf_rotation_modes(
             "remainder_deg": remainder}
 
 
+def barf_orientation_alignment(
+    est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, registered: np.ndarray | None = None
+) -> dict:
+    """BARF's alignment with its rotation fitted to the orientations instead of the centres: a check of how much
+    of BARF's rotation error the centres-only alignment decides.
+
+    R_o is the rotation that best maps the estimated orientations onto the reference's (the chordal mean of
+    R_ref_i R_est_i^T over registered images); scale and shift are BARF's for that rotation (s = RMS_ref /
+    RMS_est, t = mean_ref - s R_o mean_est). Returned:
+    - "rot_deg" (M,): each registered camera's rotation error after that alignment (degrees);
+    - "centre_rms": (BARF's, this one's) RMS distance of the aligned centres from the reference's, in reference
+      units: how much worse the centres fit when the orientations choose the rotation;
+    - "angle_deg": the angle between the two alignments' rotations.
+    On a forward-facing capture a common rotation of the orientations against the centre layout is BARF's
+    rotation error's largest part (barf_rotation_modes): it vanishes here, and centre_rms says whether the
+    centres pin the alignment (a large rise) or barely see it (no rise).
+    """
+    est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
+    R, t, s = barf_alignment(est, ref, reg)
+    R_o = project_rotation(np.einsum("nij,nkj->ik", ref[reg, :3, :3], est[reg, :3, :3]))
+    c_est, c_ref = camera_centres(est[reg]), camera_centres(ref[reg])
+    t_o = c_ref.mean(0) - s * R_o @ c_est.mean(0)
+    rms = [float(np.sqrt(np.mean(np.sum((s * c_est @ Ra.T + ta - c_ref) ** 2, axis=1)))) for Ra, ta in
+           ((R, t), (R_o, t_o))]
+    aligned = apply_sim3_to_poses(est[reg], R_o, t_o, s)
+    return {"rot_deg": np.degrees(rotation_angle_between(aligned[:, :3, :3], ref[reg, :3, :3])),
+            "centre_rms": tuple(rms),
+            "angle_deg": float(np.degrees(rotation_angle_between(R, R_o)))}
+
+
 def relative_rotation_errors(
     est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, registered: np.ndarray | None = None
 ) -> np.ndarray:
