@@ -1,5 +1,6 @@
-"""The prepared device check (benchmarks/device_fern.py) runs end to end on the CPU, shrunk, so it cannot rot
-between the sessions that are lent a GPU (issue 15 item 4)."""
+"""The benchmark scripts that tests can run: the prepared device check (benchmarks/device_fern.py) end to end on
+the CPU, shrunk, so it cannot rot between the sessions that are lent a GPU (issue 15 item 4), and
+benchmarks/pose_modes.py on a poses file of known error."""
 
 from __future__ import annotations
 
@@ -47,3 +48,33 @@ def test_device_check_without_cuda_says_so_and_exits_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["device_fern: --device cuda, but torch sees no CUDA device"]
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_pose_modes_prints_the_modes_and_the_orientation_check_of_a_run(tmp_path):
+    """benchmarks/pose_modes.py on a poses file whose orientations are all turned by 0.5 deg about the reference's
+    x (centres exact): BARF's 0.5 deg as common pitch, 0 after the orientation alignment, and the centres' rms
+    rising from 0; a file without reference poses: one line naming it, exit 2."""
+    import numpy as np
+
+    from harness.core import geometry as g
+
+    xs, ys = np.meshgrid(np.linspace(-2, 2, 5), np.linspace(-1, 1, 4))
+    centres = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(20)])
+    ref = np.stack([g.make_pose(np.eye(3), c) for c in centres])
+    est = ref.copy()
+    est[:, :3, :3] = g.so3_exp(np.radians([0.5, 0.0, 0.0])) @ est[:, :3, :3]
+    np.savez(tmp_path / "run.npz", world_from_cam=est, ref_world_from_cam=ref, registered=np.ones(20, bool))
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pose_modes.py"), str(tmp_path / "run.json")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    cells = [c.strip() for c in out.stdout.splitlines()[2].strip("|").split("|")]
+    assert cells[0] == "run" and float(cells[1]) == pytest.approx(0.5, abs=1e-3)
+    assert float(cells[3]) == pytest.approx(0.5, abs=0.01)  # pitch
+    assert float(cells[8]) == pytest.approx(0.0, abs=1e-3)
+    rms_barf, rms_orient = (float(x) for x in cells[9].split("->"))
+    assert rms_barf < 1e-4 and rms_orient > 1e-3
+    np.savez(tmp_path / "bad.npz", world_from_cam=est)
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pose_modes.py"), str(tmp_path / "bad.npz")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
+    assert "bad.npz" in bad.stderr
