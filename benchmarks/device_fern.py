@@ -35,19 +35,15 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 BARF_FERN = {"barf_rot_deg": 0.191, "barf_trans_x100": 0.192, "steps": 200000}  # BARF (Lin et al. 2021), Table 3
 
 
 def score(result, reference) -> dict:
     """BARF's rotation deg / translation x100 and the harness's ate_rel of a MethodResult against the reference."""
-    from harness.core.metrics import barf_errors, evaluate_poses
+    from harness.core.metrics import evaluate_poses
 
-    rot, trans = barf_errors(result.world_from_cam, reference.world_from_cam, result.registered)
     ev = evaluate_poses(result.world_from_cam, reference.world_from_cam, result.registered)
-    return {"barf_rot_deg": float(np.mean(rot)), "barf_trans_x100": float(100 * np.mean(trans)),
-            "ate_rel": float(ev["ate_rel"]), "n_registered": int(result.registered.sum())}
+    return {k: ev[k] for k in ("barf_rot_deg", "barf_trans_x100", "ate_rel", "n_registered")}
 
 
 def run_preset(preset: str, inputs, reference, device: str, seed: int, overrides: dict) -> dict:

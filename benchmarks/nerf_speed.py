@@ -52,7 +52,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     from datasets.blender import load
     from methods.nerf.method import Barf, Nerf, NerfMM, object_frame
-    from methods.nerf.trainer import NerfTrainer, Space, resolve_auto
+    from methods.nerf.trainer import NerfTrainer, Space
 
     overrides = dict(kv.split("=", 1) for kv in args.set)
     scene = load(os.path.join(args.data, "nerf_synthetic", "lego"))
@@ -62,10 +62,10 @@ def main() -> None:
         cls = classes[name]
         for preset in args.presets.split(","):
             m = cls.create(preset, **overrides)
-            cfg = dict(m.config)
+            cfg = m.resolved_config("box")  # the method's own autos too, as its runs use them
             if cls.refine_poses and "pose_warmup" in cfg:
                 cfg["pose_warmup"] = 0.0  # time the steady state: poses move
-            images, K = m._prepare_images(inputs, scene.K, int(resolve_auto(cfg, "box")["max_size"]))
+            images, K = m._prepare_images(inputs, scene.K, int(cfg["max_size"]))
             n = len(images)
             fixed = np.zeros(n, bool)
             fixed[0] = True

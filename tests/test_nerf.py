@@ -306,8 +306,8 @@ def test_auto_steps_rays_and_samples_resolve_per_field_space():
 
 
 def test_field_lr_floor_stops_the_decay_there_and_leaves_the_early_run_and_the_pose_lr_alone():
-    """lr_field_floor (a multiple of lr_field, here under 1): the field's lr follows the exponential schedule until it reaches
-    the floor and stays there; before that step, and for the pose optimiser throughout, the lr is the one without
+    """lr_field_floor (a multiple of lr_field, here under 1): the field's lr follows the exponential schedule until
+    it reaches the floor and stays there; before that step, and for the pose optimiser throughout, the lr is the one without
     a floor (a floor above the schedule's value at start_steps: the next test)."""
     plain, floored = _tiny_trainer(steps=100, lr_field_floor=0.0), _tiny_trainer(steps=100, lr_field_floor=0.2)
     lr0, lr1 = float(plain.cfg["lr_field"]), float(plain.cfg["lr_field_end"])

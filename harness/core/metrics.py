@@ -216,13 +216,12 @@ def barf_orientation_alignment(
     est, ref, reg = _check_inputs(est_world_from_cam, ref_world_from_cam, registered)
     R, t, s = barf_alignment(est, ref, reg)
     R_o = project_rotation(np.einsum("nij,nkj->ik", ref[reg, :3, :3], est[reg, :3, :3]))
-    c_est, c_ref = camera_centres(est[reg]), camera_centres(ref[reg])
-    t_o = c_ref.mean(0) - s * R_o @ c_est.mean(0)
-    rms = [float(np.sqrt(np.mean(np.sum((s * c_est @ Ra.T + ta - c_ref) ** 2, axis=1)))) for Ra, ta in
-           ((R, t), (R_o, t_o))]
-    aligned = apply_sim3_to_poses(est[reg], R_o, t_o, s)
+    c_ref = camera_centres(ref[reg])
+    t_o = c_ref.mean(0) - s * R_o @ camera_centres(est[reg]).mean(0)
+    barf_aligned, aligned = (apply_sim3_to_poses(est[reg], Ra, ta, s) for Ra, ta in ((R, t), (R_o, t_o)))
+    rms = tuple(_rmse(np.linalg.norm(camera_centres(a) - c_ref, axis=-1)) for a in (barf_aligned, aligned))
     return {"rot_deg": np.degrees(rotation_angle_between(aligned[:, :3, :3], ref[reg, :3, :3])),
-            "centre_rms": tuple(rms),
+            "centre_rms": rms,
             "angle_deg": float(np.degrees(rotation_angle_between(R, R_o)))}
 
 
