@@ -73,26 +73,33 @@ def run_preset(preset: str, inputs, reference, device: str, seed: int, overrides
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
+    # the docstring's first paragraph, whole: its first line alone stops mid-sentence
+    ap = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"], help="torch device of every stage")
     ap.add_argument("--minutes", type=float, default=6.0, help="time box of the paper preset's run (stage 2)")
     ap.add_argument("--probe-steps", type=int, default=300, help="steps of the paper preset timed in stage 1")
     ap.add_argument("--tiny-steps", type=int, default=0, help="stage 3's steps (0: the tiny preset's own)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the runs' seed (the harness's --seed)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="an option override for every stage (the CPU check shrinks the paper preset with these)")
-    ap.add_argument("--data", default=os.environ.get("HARNESS_DATA", "../shared/data"))
+    ap.add_argument("--data", default=os.environ.get("HARNESS_DATA", "../shared/data"),
+                    help="data root holding nerf_llff_data/fern (default: $HARNESS_DATA, else ../shared/data)")
     ap.add_argument("--out", default="", help="folder for device_fern.json (none: stdout only)")
     args = ap.parse_args(argv)
 
     import torch
 
     from harness.app.registry import load_scene
+    from harness.core.errors import HarnessError
 
     if args.device == "cuda" and not torch.cuda.is_available():
         print("device_fern: --device cuda, but torch sees no CUDA device", file=sys.stderr)
         return 2
-    scene = load_scene("fern", args.data)
+    try:
+        scene = load_scene("fern", args.data)
+    except HarnessError as exc:  # no scene: one line, before anything is run or written
+        print(f"device_fern: {exc}", file=sys.stderr)
+        return 2
     inputs, reference = scene.split()
     lines: list[dict] = []
     overrides = dict(kv.split("=", 1) for kv in args.set)

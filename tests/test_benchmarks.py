@@ -50,6 +50,16 @@ def test_device_check_without_cuda_says_so_and_exits_2(tmp_path):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+def test_device_check_without_the_scene_says_where_it_looked_and_exits_2(tmp_path):
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--device", "cpu", "--data", str(tmp_path / "none"),
+                           "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("device_fern: dataset 'fern' not found")
+    assert str(tmp_path / "none" / "nerf_llff_data" / "fern") in lines[0]
+    assert not (tmp_path / "out").exists()  # nothing written
+
+
 def test_pose_modes_prints_the_modes_and_the_orientation_check_of_a_run(tmp_path):
     """benchmarks/pose_modes.py on a poses file whose orientations are all turned by 0.5 deg about the reference's
     x (centres exact): BARF's 0.5 deg as common pitch, 0 after the orientation alignment, and the centres' rms
